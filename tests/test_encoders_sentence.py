@@ -160,7 +160,7 @@ def test_tfhub_savedmodel_encodes_like_the_module(
     np.testing.assert_allclose(out, direct, rtol=1e-6, atol=1e-6)
     assert enc.encode([]).shape == (0, TOY_DIM)
     assert load_sentence_encoder(f"tfhub:{path}") is enc
-    assert load_sentence_encoder(str(path)) is not None  # a bare SavedModel dir works too
+    assert load_sentence_encoder(str(path)) is enc  # a bare SavedModel dir is the same spec
 
 
 def test_tfhub_checksum_is_over_the_savedmodel_files(
