@@ -13,6 +13,7 @@
 #   127.0.0.1 with its socket in that directory, creates the database `taskkb`, and prints
 #   the two `export` lines on stdout. Everything else goes to stderr. As root, the server runs
 #   as the `postgres` user (or a `taskkb-pg` system user made for it): PostgreSQL refuses root.
+#   Exit status 3: no binaries and --no-install.
 # stop DIR
 #   Stops the server started in DIR and deletes DIR (only a directory this script made).
 set -euo pipefail
@@ -87,7 +88,10 @@ start() {
     [[ "${1:-}" == "--no-install" ]] && install=0
     local bindir
     if ! bindir="$(find_bindir)"; then
-        [[ $install -eq 1 ]] || die "no PostgreSQL server binaries (initdb, pg_ctl) found"
+        if [[ $install -eq 0 ]]; then
+            log "no PostgreSQL server binaries (initdb, pg_ctl) found"
+            exit 3
+        fi
         install_postgres
         bindir="$(find_bindir)" || die "postgresql installed but initdb/pg_ctl not found"
     fi

@@ -6,9 +6,10 @@ wrapped in ``IndexIDMap2`` so that FAISS ids are the database's task ids. Scores
 as the paper's angular similarity, Eq. (4).
 
 The index is derived data. Its file is written atomically (temporary file, fsync, rename)
-next to a JSON manifest (kind, model, count, highest id, store revision); whoever opens it
-compares the manifest with the store and catches up or rebuilds. Task norms are kept beside
-the vectors so magnitude similarity (Eq. 5) can re-rank without touching the database.
+and carries a JSON manifest (kind, model, count, highest id, store revision) in its header;
+whoever opens it compares the manifest with the store and catches up or rebuilds. Task
+norms are kept beside the vectors so magnitude similarity (Eq. 5) can re-rank without touching
+the database.
 """
 
 from __future__ import annotations
@@ -91,6 +92,9 @@ class VectorIndex:
     def __len__(self) -> int:
         return int(self._faiss.ntotal)
 
+    def __contains__(self, task_id: object) -> bool:
+        return isinstance(task_id, int) and task_id in self._norms
+
     def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
         """Add vectors under database ids (ids new to the index)."""
         if len(ids) == 0:
@@ -119,17 +123,38 @@ class VectorIndex:
         return np.array([self._norms.get(int(i), 0.0) for i in ids], dtype=np.float64)
 
     def search(
-        self, queries: np.ndarray, k: int, exclude: Iterable[int] = ()
+        self,
+        queries: np.ndarray,
+        k: int,
+        exclude: Iterable[int] = (),
+        allow: np.ndarray | None = None,
     ) -> list[Hits]:
-        """The ``k`` nearest stored vectors of each query, by cosine, excluding some ids."""
+        """The ``k`` nearest stored vectors of each query, by cosine.
+
+        Args:
+            queries: ``(n, dim)`` or ``(dim,)`` query vectors (normalised here).
+            k: how many hits per query.
+            exclude: ids never returned (the query task itself).
+            allow: when given, only these ids are searched (a category's tasks).
+        """
+        import faiss
+
         unit, _ = normalized(queries)
         banned = set(exclude)
-        total = len(self)
+        total = len(self) if allow is None else len(allow)
         if total == 0 or k <= 0:
             empty = Hits(np.zeros(0, np.int64), np.zeros(0))
             return [empty for _ in range(unit.shape[0])]
-        want = min(total, k + len(banned))
-        cos, ids = self._faiss.search(unit, want)
+        want = min(len(self), k + len(banned))
+        params = None
+        if allow is not None:
+            selector = faiss.IDSelectorBatch(np.ascontiguousarray(allow, dtype=np.int64))
+            params = (
+                faiss.SearchParametersHNSW(sel=selector, efSearch=self._ef_search())
+                if self.kind == "hnsw"
+                else faiss.SearchParameters(sel=selector)
+            )
+        cos, ids = self._faiss.search(unit, want, params=params)
         out = []
         for row_cos, row_ids in zip(cos, ids, strict=True):
             keep = [(i, c) for i, c in zip(row_ids.tolist(), row_cos.tolist(), strict=True)
@@ -137,6 +162,11 @@ class VectorIndex:
             out.append(Hits(np.array([i for i, _ in keep], dtype=np.int64),
                             np.clip(np.array([c for _, c in keep], dtype=np.float64), -1, 1)))
         return out
+
+    def _ef_search(self) -> int:
+        import faiss
+
+        return int(faiss.downcast_index(self._faiss.index).hnsw.efSearch)
 
     def set_ef_search(self, ef: int) -> None:
         """HNSW's search breadth (recall against speed); no effect on a flat index."""
@@ -148,17 +178,26 @@ class VectorIndex:
     # -- files ---------------------------------------------------------------------------
 
     def save(self, path: Path, manifest: Manifest) -> None:
-        """Write index, norms and manifest atomically (each file replaced by a rename)."""
+        """Write manifest, norms and FAISS index as one file, atomically (fsync + rename).
+
+        One file rather than three: whoever reads it gets a manifest that describes exactly
+        the vectors beside it, whatever other processes were writing at the time.
+        """
         import faiss
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        ids = np.fromiter(self._norms.keys(), dtype=np.int64, count=len(self._norms))
-        norms = np.fromiter(self._norms.values(), dtype=np.float64, count=len(self._norms))
-        _atomic_write(path, faiss.serialize_index(self._faiss).tobytes())
-        _atomic_write(_norms_path(path), _pack_norms(ids, norms))
-        # The manifest goes last: a crash before it leaves an old manifest, which disagrees
-        # with the new files' contents only in ways the open-time check detects (count).
-        _atomic_write(_manifest_path(path), json.dumps(asdict(manifest)).encode())
+        ids = np.fromiter(self._norms.keys(), dtype="<i8", count=len(self._norms))
+        norms = np.fromiter(self._norms.values(), dtype="<f8", count=len(self._norms))
+        head = json.dumps(asdict(manifest)).encode()
+        parts = [
+            _MAGIC,
+            np.array([len(head), len(ids)], dtype="<i8").tobytes(),
+            head,
+            ids.tobytes(),
+            norms.tobytes(),
+            faiss.serialize_index(self._faiss).tobytes(),
+        ]
+        _atomic_write(path, b"".join(parts))
 
     @classmethod
     def load(cls, path: Path) -> tuple[VectorIndex, Manifest]:
@@ -166,47 +205,39 @@ class VectorIndex:
         import faiss
 
         try:
-            manifest = Manifest(**json.loads(_manifest_path(path).read_text()))
-            raw = np.frombuffer(path.read_bytes(), dtype=np.uint8)
-            index = faiss.deserialize_index(raw)
-            ids, norms = _unpack_norms(_norms_path(path).read_bytes())
-        except (OSError, ValueError, TypeError, RuntimeError) as exc:
+            raw = path.read_bytes()
+            if not raw.startswith(_MAGIC):
+                raise ValueError("not a taskkb index file")
+            at = len(_MAGIC)
+            head_len, n = (int(x) for x in np.frombuffer(raw[at : at + 16], dtype="<i8"))
+            at += 16
+            manifest = Manifest(**json.loads(raw[at : at + head_len]))
+            at += head_len
+            ids = np.frombuffer(raw[at : at + 8 * n], dtype="<i8").astype(np.int64)
+            at += 8 * n
+            norms = np.frombuffer(raw[at : at + 8 * n], dtype="<f8").astype(np.float64)
+            at += 8 * n
+            if len(ids) != n or len(norms) != n:
+                raise ValueError("truncated")
+            index = faiss.deserialize_index(np.frombuffer(raw, dtype=np.uint8, offset=at))
+        except (OSError, ValueError, TypeError, KeyError, RuntimeError) as exc:
             raise ValueError(f"unreadable index {path}: {exc}") from None
         if manifest.version != MANIFEST_VERSION:
             raise ValueError(f"index {path}: manifest version {manifest.version}")
-        if index.ntotal != manifest.count or len(ids) != manifest.count:
+        if index.ntotal != manifest.count or n != manifest.count:
             raise ValueError(f"index {path}: holds {index.ntotal}, manifest says {manifest.count}")
         if index.d != manifest.dim:
             raise ValueError(f"index {path}: dim {index.d}, manifest says {manifest.dim}")
         self = cls.__new__(cls)
         self.dim = manifest.dim
-        self.kind = manifest.kind  # type: ignore[assignment]
+        self.kind = "hnsw" if manifest.kind == "hnsw" else "flat"
         self._faiss = index
         self._norms = dict(zip(ids.tolist(), norms.tolist(), strict=True))
-        self.max_id = int(ids.max()) if len(ids) else 0
+        self.max_id = int(ids.max()) if n else 0
         return self, manifest
 
 
-def _manifest_path(path: Path) -> Path:
-    return path.with_suffix(".manifest.json")
-
-
-def _norms_path(path: Path) -> Path:
-    return path.with_suffix(".norms")
-
-
-def _pack_norms(ids: np.ndarray, norms: np.ndarray) -> bytes:
-    header = np.array([len(ids)], dtype="<i8").tobytes()
-    return header + ids.astype("<i8").tobytes() + norms.astype("<f8").tobytes()
-
-
-def _unpack_norms(raw: bytes) -> tuple[np.ndarray, np.ndarray]:
-    n = int(np.frombuffer(raw[:8], dtype="<i8")[0])
-    if len(raw) != 8 + 16 * n:
-        raise ValueError("norms file truncated")
-    ids = np.frombuffer(raw[8 : 8 + 8 * n], dtype="<i8").astype(np.int64)
-    norms = np.frombuffer(raw[8 + 8 * n :], dtype="<f8").astype(np.float64)
-    return ids, norms
+_MAGIC = b"TASKKB-INDEX-1\n"
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

@@ -122,6 +122,7 @@ tasks = Table(
     Column("canonical_json", Text, nullable=False),
     Column("source_xml", Text, nullable=True),
     Column("content_hash", String(64), nullable=False),
+    Column("from_stdin", Boolean, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
     Column("updated_at", DateTime(timezone=True), nullable=False),
     UniqueConstraint("content_hash"),
@@ -130,6 +131,18 @@ tasks = Table(
     Index(None, "source", "tree_id"),
     sqlite_autoincrement=True,  # ids are index ids: never reuse one
 )
+
+task_sources = Table(
+    "task_sources",
+    metadata,
+    Column("source", String, primary_key=True),
+    Column("tree_id", String, primary_key=True),
+    Column("task_id", Integer, ForeignKey("tasks.id", ondelete="CASCADE"), nullable=False),
+    Index(None, "task_id"),
+)
+"""Where each task occurs: one row per (file, tree ID). A task is stored once however many
+files hold the same tree; it is updated in place, or deleted, only when no other file (and no
+read from standard input, ``tasks.from_stdin``) still holds its content."""
 
 embeddings = Table(
     "embeddings",
@@ -236,11 +249,11 @@ class TaskRecord:
 class AddOutcome:
     """What :meth:`Transaction.add_tasks` did with one record.
 
-    ``status`` is ``"stored"`` (a new row), ``"updated"`` (the row of the same source and tree
+    ``status`` is ``"stored"`` (a new row), ``"updated"`` (the row of the same file and tree
     ID got the new content, same id, its old vectors and references dropped) or
-    ``"duplicate"`` (this content is already stored as ``task_id``). ``replaced`` is the id of a
-    row of the same source and tree ID that was removed because its new content duplicates
-    another row (so nothing stale is left).
+    ``"duplicate"`` (this content is already stored as ``task_id``). ``replaced`` is the id of
+    the task that the same file and tree ID held before, deleted because the new content was
+    stored already and nothing else held the old one (so nothing stale is left).
     """
 
     status: Status
@@ -420,7 +433,7 @@ def migrations_dir() -> Path:
     raise TaskKBError(f"taskkb's database migrations are missing (looked in {here})")
 
 
-def _alembic_config(connection: Connection | None = None) -> Any:
+def alembic_config(connection: Connection | None = None) -> Any:
     """An Alembic ``Config`` built in code (there is no alembic.ini)."""
     from alembic.config import Config
 
@@ -452,7 +465,7 @@ def _migrate(engine: Engine, url: str) -> UpgradeResult:
     from alembic.script import ScriptDirectory
     from alembic.util.exc import CommandError
 
-    cfg = _alembic_config()
+    cfg = alembic_config()
     script = ScriptDirectory.from_config(cfg)
     head = script.get_current_head()
     with engine.execution_options(**{_WRITE: True}).connect() as conn, conn.begin():
@@ -578,16 +591,30 @@ def _vectors(blobs: Sequence[bytes], context: str) -> np.ndarray:
     )
 
 
+Key = tuple[str, str]  # (source file, tree ID)
+
+
 @dataclass(eq=False)
 class _Slot:
-    """A task row as :meth:`Transaction.add_tasks` plans it (``id`` None: to be inserted)."""
+    """A task row as :meth:`Transaction.add_tasks` plans it (``id`` None: to be inserted).
+
+    ``occs`` are the (file, tree ID) keys holding its content, ``stdin`` whether a read from
+    standard input holds it too, ``source`` the primary source kept in ``tasks.source``.
+    """
 
     id: int | None
     hash: str
-    key: tuple[str, str] | None
+    source: str
+    occs: set[Key]
+    stdin: bool
     values: dict[str, Any] | None = None
     dropped: bool = False
     alias: _Slot | None = None
+    stdin_changed: bool = False
+
+    def orphan(self) -> bool:
+        """Nothing holds this content any more."""
+        return not self.occs and not self.stdin
 
     def final(self) -> _Slot:
         slot = self
@@ -635,14 +662,18 @@ class Reader:
         source: str | None = None,
         limit: int | None = None,
     ) -> list[StoredTask]:
-        """Tasks matching every given field, by id."""
+        """Tasks matching every given field, by id (``source``: a file holding the tree,
+        or ``"-"`` for trees read from standard input)."""
         q = sa.select(*_TASK_COLUMNS).order_by(tasks.c.id)
         if tree_id is not None:
             q = q.where(tasks.c.tree_id == tree_id)
         if category is not None:
             q = q.where(tasks.c.category == category)
-        if source is not None:
-            q = q.where(tasks.c.source == source)
+        if source == STDIN_SOURCE:
+            q = q.where(tasks.c.from_stdin.is_(True))
+        elif source is not None:
+            held = sa.select(task_sources.c.task_id).where(task_sources.c.source == source)
+            q = q.where(tasks.c.id.in_(held))
         if limit is not None:
             q = q.limit(limit)
         return [_task(r) for r in self._conn.execute(q)]
@@ -650,6 +681,24 @@ class Reader:
     def tasks_by_tree_id(self, tree_id: str) -> list[StoredTask]:
         """Every task whose tree has this ID (for resolving ``<SubTree ID>`` across files)."""
         return self.find_tasks(tree_id=tree_id)
+
+    def ids_by_content_hash(self, hashes: Sequence[str]) -> dict[str, int]:
+        """The ids of the stored tasks with these content hashes (absent ones left out)."""
+        found: dict[str, int] = {}
+        for chunk in _chunks(list(dict.fromkeys(hashes))):
+            q = sa.select(tasks.c.content_hash, tasks.c.id).where(tasks.c.content_hash.in_(chunk))
+            found.update((r[0], r[1]) for r in self._conn.execute(q))
+        return found
+
+    def sources_of(self, task_id: int) -> list[str]:
+        """The files holding a task's tree (``"-"`` first when it was read from stdin)."""
+        o = task_sources.c
+        q = sa.select(o.source).where(o.task_id == task_id).order_by(o.source)
+        files = list(self._conn.execute(q).scalars())
+        stdin = self._conn.execute(
+            sa.select(tasks.c.from_stdin).where(tasks.c.id == task_id)
+        ).scalar_one_or_none()
+        return [STDIN_SOURCE, *files] if stdin else files
 
     def task_ids(self) -> list[int]:
         """Every task id, ascending."""
@@ -800,63 +849,83 @@ class Transaction(Reader):
     def add_tasks(self, batch: Sequence[TaskRecord]) -> list[AddOutcome]:
         """Store a batch of trees, one outcome per record in order (see :class:`AddOutcome`).
 
-        Content already stored (by hash) is a duplicate. A record with the source and tree ID
-        of a stored row but other content updates that row in place (same id; its vectors
-        and sub-tree references are dropped, for the caller to write anew). Records of source
-        ``"-"`` are never matched by source. Later records of the batch see earlier ones.
+        Content already stored (by hash) is a ``duplicate``: the record's file is noted as one
+        more place holding that task. A record whose (file, tree ID) held other content moves
+        that key to the new content: the old task is updated in place (same id; its vectors
+        and sub-tree references dropped, for the caller to write anew) when nothing else
+        holds it, deleted when the new content is already stored, and kept untouched when
+        another file (or standard input) still holds it. Records of source ``"-"`` are never
+        matched by source. Later records of the batch see the earlier ones.
         """
         if not batch:
             return []
         now = _utcnow()
-        by_hash, by_key = self._existing_slots(batch)
+        by_hash, key_owner = self._load_slots(batch)
+        initial = dict(key_owner)
         new_slots: list[_Slot] = []
         updated: dict[int, _Slot] = {}  # db id -> slot, in order of last change
         plan: list[tuple[Status, _Slot, _Slot | None]] = []
 
-        def drop(slot: _Slot, alias: _Slot) -> None:
-            slot.dropped, slot.alias = True, alias
+        def rehash(slot: _Slot, new_hash: str) -> None:
             if by_hash.get(slot.hash) is slot:
                 del by_hash[slot.hash]
-            if slot.key is not None and by_key.get(slot.key) is slot:
-                del by_key[slot.key]
-            if slot.id is not None:
-                updated.pop(slot.id, None)
+            slot.hash = new_hash
+            by_hash[new_hash] = slot
+
+        def attach(slot: _Slot, key: Key | None) -> None:
+            if key is None:
+                if not slot.stdin:
+                    slot.stdin = slot.stdin_changed = True
+            else:
+                slot.occs.add(key)
+                key_owner[key] = slot
 
         for rec in batch:
             key = None if rec.source == STDIN_SOURCE else (rec.source, rec.tree_id)
             dup = by_hash.get(rec.content_hash)
-            old = by_key.get(key) if key is not None else None
-            if dup is not None:
-                replaced = None
-                if old is not None and old is not dup:
-                    drop(old, dup)
+            old = key_owner.get(key) if key is not None else None
+            if old is not None and old is dup:  # unchanged
+                plan.append(("duplicate", dup, None))
+                continue
+            replaced = None
+            if old is not None:
+                assert key is not None
+                old.occs.discard(key)
+                del key_owner[key]
+                if old.orphan():
+                    if dup is None:  # the key's content changed and nothing else holds it
+                        rehash(old, rec.content_hash)
+                        old.source = rec.source
+                        old.values = self._row(rec, now, created=old.id is None)
+                        attach(old, key)
+                        if old.id is not None:
+                            updated.pop(old.id, None)
+                            updated[old.id] = old
+                        plan.append(("updated" if old.id is not None else "stored", old, None))
+                        continue
+                    old.dropped, old.alias = True, dup  # its new content is stored already
+                    if by_hash.get(old.hash) is old:
+                        del by_hash[old.hash]
+                    if old.id is not None:
+                        updated.pop(old.id, None)
                     replaced = old
+            if dup is not None:
+                attach(dup, key)
                 plan.append(("duplicate", dup, replaced))
-            elif old is not None:
-                if by_hash.get(old.hash) is old:
-                    del by_hash[old.hash]
-                old.hash = rec.content_hash
-                old.values = self._row(rec, now, created=old.id is None)
-                by_hash[rec.content_hash] = old
-                if old.id is not None:
-                    updated.pop(old.id, None)
-                    updated[old.id] = old
-                plan.append(("updated" if old.id is not None else "stored", old, None))
             else:
-                slot = _Slot(None, rec.content_hash, key, self._row(rec, now, created=True))
-                new_slots.append(slot)
+                slot = _Slot(None, rec.content_hash, rec.source, set(), False)
+                slot.values = self._row(rec, now, created=True)
                 by_hash[slot.hash] = slot
-                if key is not None:
-                    by_key[key] = slot
-                plan.append(("stored", slot, None))
+                new_slots.append(slot)
+                attach(slot, key)
+                plan.append(("stored", slot, replaced))
 
-        self._apply(by_hash, new_slots, updated, plan)
+        self._apply(initial, key_owner, new_slots, updated, plan)
         out: list[AddOutcome] = []
         for status, slot, replaced in plan:
             final = slot.final()
             assert final.id is not None
-            gone = replaced.id if replaced is not None else None
-            out.append(AddOutcome(status, final.id, gone))
+            out.append(AddOutcome(status, final.id, replaced.id if replaced else None))
         return out
 
     @staticmethod
@@ -874,82 +943,137 @@ class Transaction(Reader):
         }
         if created:
             row["created_at"] = now
+            row["from_stdin"] = False  # set from the slot just before the insert
         return row
 
-    def _existing_slots(
+    def _load_slots(
         self, batch: Sequence[TaskRecord]
-    ) -> tuple[dict[str, _Slot], dict[tuple[str, str], _Slot]]:
-        """Slots of the stored rows the batch can meet, by content hash and by (source, ID)."""
-        t = tasks.c
-        slots: dict[int, _Slot] = {}
-        hashes = list(dict.fromkeys(r.content_hash for r in batch))
+    ) -> tuple[dict[str, _Slot], dict[Key, _Slot]]:
+        """Slots of the stored tasks the batch can meet: by content hash and by key."""
+        t, o = tasks.c, task_sources.c
         keys = {(r.source, r.tree_id) for r in batch if r.source != STDIN_SOURCE}
-        sources = list(dict.fromkeys(s for s, _ in keys))
-        rows: list[Any] = []
-        for chunk in _chunks(hashes):
-            q = sa.select(t.id, t.content_hash, t.source, t.tree_id)
-            rows.extend(self._conn.execute(q.where(t.content_hash.in_(chunk))))
-        for chunk in _chunks(sources):
-            q = sa.select(t.id, t.content_hash, t.source, t.tree_id).where(t.source.in_(chunk))
-            rows.extend(r for r in self._conn.execute(q) if (r.source, r.tree_id) in keys)
-        by_hash: dict[str, _Slot] = {}
-        by_key: dict[tuple[str, str], _Slot] = {}
-        for r in sorted(rows, key=lambda r: r.id):
-            slot = slots.get(r.id)
-            if slot is None:
-                key = None if r.source == STDIN_SOURCE else (r.source, r.tree_id)
-                slot = slots[r.id] = _Slot(r.id, r.content_hash, key)
-                by_hash[slot.hash] = slot
-                if key is not None:
-                    by_key.setdefault(key, slot)
-        return by_hash, by_key
+        owner_of: dict[Key, int] = {}
+        for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys))):
+            q = sa.select(o.source, o.tree_id, o.task_id).where(o.source.in_(chunk))
+            owner_of.update(
+                ((r.source, r.tree_id), r.task_id)
+                for r in self._conn.execute(q)
+                if (r.source, r.tree_id) in keys
+            )
+        rows: dict[int, Any] = {}
+        cols = (t.id, t.content_hash, t.source, t.from_stdin)
+        for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch))):
+            rows.update((r.id, r) for r in self._conn.execute(
+                sa.select(*cols).where(t.content_hash.in_(chunk))
+            ))
+        for chunk in _chunks(sorted(set(owner_of.values()) - set(rows))):
+            rows.update((r.id, r) for r in self._conn.execute(
+                sa.select(*cols).where(t.id.in_(chunk))
+            ))
+        slots = {
+            i: _Slot(i, r.content_hash, r.source, set(), bool(r.from_stdin))
+            for i, r in rows.items()
+        }
+        for chunk in _chunks(sorted(slots)):
+            q = sa.select(o.task_id, o.source, o.tree_id).where(o.task_id.in_(chunk))
+            for r in self._conn.execute(q):
+                slots[r.task_id].occs.add((r.source, r.tree_id))
+        by_hash = {slot.hash: slot for slot in slots.values()}
+        return by_hash, {k: slots[i] for k, i in owner_of.items()}
 
     def _apply(
         self,
-        by_hash: dict[str, _Slot],
+        initial: dict[Key, _Slot],
+        key_owner: dict[Key, _Slot],
         new_slots: list[_Slot],
         updated: dict[int, _Slot],
         plan: list[tuple[Status, _Slot, _Slot | None]],
     ) -> None:
-        """Write the planned rows: removals, then updates, then inserts (so that no unique
-        content hash is ever held twice)."""
-        t = tasks.c
-        dropped = sorted(
-            {s.id for _, _, r in plan if r is not None and r.id is not None for s in [r]}
-        )
+        """Write the plan. Order matters for the unique content hash: deletions, then
+        updates, then inserts; keys are moved off a task before it is deleted."""
+        t, o = tasks.c, task_sources.c
+        moved = [k for k, slot in key_owner.items() if initial.get(k) is not slot]
+        stale = [k for k in moved if k in initial]
+        if stale:
+            self._conn.execute(
+                sa.delete(task_sources).where(
+                    o.source == bindparam("b_s"), o.tree_id == bindparam("b_t")
+                ),
+                [{"b_s": src, "b_t": tid} for src, tid in stale],
+            )
+        dropped = [r.id for _, _, r in plan if r is not None and r.id is not None]
         if dropped:
             self.remove_tasks(dropped)
         if updated:
-            ids = list(updated)
-            # Park the updated rows' hashes first: one batch may move a hash between rows.
-            park = sa.update(tasks).where(t.id == bindparam("b_id"))
-            self._conn.execute(
-                park.values(content_hash=bindparam("b_park")),
-                [{"b_id": i, "b_park": f"~{i}"} for i in ids],
-            )
-            cols = [c for c in updated[ids[0]].values or {} if c != "created_at"]
-            upd = sa.update(tasks).where(t.id == bindparam("b_id"))
-            upd = upd.values({c: bindparam(f"b_{c}") for c in cols})
-            self._conn.execute(
-                upd,
-                [
-                    {"b_id": i, **{f"b_{c}": (updated[i].values or {})[c] for c in cols}}
-                    for i in ids
-                ],
-            )
-            for chunk in _chunks(ids):
-                self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id.in_(chunk)))
-                self._conn.execute(
-                    sa.delete(subtree_refs).where(subtree_refs.c.task_id.in_(chunk))
-                )
-            self._log_removals(ids)
-        live = [s for s in new_slots if not s.dropped]
+            self._update_in_place(updated)
+        live = [slot for slot in new_slots if not slot.dropped]
+        for slot in live:
+            assert slot.values is not None
+            slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
+            holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
+            if slot.values["source"] not in holders:
+                slot.values["source"] = slot.source = min(holders)
         if live:
             ins = sa.insert(tasks).returning(t.id, sort_by_parameter_order=True)
-            new_ids = self._conn.execute(ins, [s.values for s in live]).scalars().all()
+            new_ids = self._conn.execute(ins, [slot.values for slot in live]).scalars().all()
             for slot, new_id in zip(live, new_ids, strict=True):
                 slot.id = int(new_id)
-        if dropped or updated or live:
+        if moved:
+            self._conn.execute(
+                sa.insert(task_sources),
+                [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id} for k in moved],
+            )
+        live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
+        stdin_ids = [slot.id for slot in live_slots.values() if slot.stdin_changed]
+        for chunk in _chunks(stdin_ids):
+            self._conn.execute(sa.update(tasks).where(t.id.in_(chunk)).values(from_stdin=True))
+        # A task that lost the key of its primary source names another holder instead.
+        losers = {
+            id(slot): slot
+            for k, slot in initial.items()
+            if key_owner.get(k) is not slot and not slot.dropped and slot.id not in updated
+        }
+        self._set_primary(list(losers.values()))
+        if stale or moved or dropped or updated or live or stdin_ids:
+            self.dirty = True
+
+    def _update_in_place(self, updated: dict[int, _Slot]) -> None:
+        """New content for existing rows; their vectors and references go."""
+        t = tasks.c
+        ids = list(updated)
+        # Park the rows' hashes first: one batch may move a hash from one row to another.
+        self._conn.execute(
+            sa.update(tasks).where(t.id == bindparam("b_id")).values(
+                content_hash=bindparam("b_park")
+            ),
+            [{"b_id": i, "b_park": f"~{i}"} for i in ids],
+        )
+        cols = [c for c in updated[ids[0]].values or {} if c not in ("created_at", "from_stdin")]
+        upd = sa.update(tasks).where(t.id == bindparam("b_id"))
+        self._conn.execute(
+            upd.values({c: bindparam(f"b_{c}") for c in cols}),
+            [{"b_id": i, **{f"b_{c}": (updated[i].values or {})[c] for c in cols}} for i in ids],
+        )
+        for chunk in _chunks(ids):
+            self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id.in_(chunk)))
+            self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id.in_(chunk)))
+        self._log_removals(ids)
+
+    def _set_primary(self, slots: Sequence[_Slot]) -> None:
+        """Point ``tasks.source`` of each slot at a source that still holds it."""
+        changes = []
+        for slot in slots:
+            holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
+            if slot.source not in holders and holders:
+                slot.source = min(holders)
+                changes.append({"b_id": slot.id, "b_source": slot.source})
+        if changes:
+            self._conn.execute(
+                sa.update(tasks).where(tasks.c.id == bindparam("b_id")).values(
+                    source=bindparam("b_source")
+                ),
+                changes,
+            )
             self.dirty = True
 
     def _log_removals(self, task_ids: Sequence[int]) -> None:
@@ -959,7 +1083,8 @@ class Transaction(Reader):
             )
 
     def remove_tasks(self, task_ids: Sequence[int]) -> list[int]:
-        """Delete tasks (their vectors and references go with them); returns those deleted."""
+        """Delete tasks (their vectors, references and file keys go with them); returns the
+        ids that were there."""
         gone: list[int] = []
         unique = list(dict.fromkeys(int(i) for i in task_ids))
         for chunk in _chunks(unique):
@@ -974,15 +1099,43 @@ class Transaction(Reader):
         """Delete one task; False when there was none."""
         return bool(self.remove_tasks([task_id]))
 
-    def prune_source(self, source: str, keep: Collection[str]) -> list[int]:
-        """Delete the tasks of a file whose tree IDs are not in ``keep`` (trees that left
-        the file since it was last ingested); returns the deleted ids."""
+    def prune_source(self, source: str, keep: Collection[str] = ()) -> list[int]:
+        """Forget the trees of a file whose IDs are not in ``keep`` (trees that left the file
+        since it was last read; ``keep=()``: the file is gone). Tasks that nothing else holds
+        are deleted; returns their ids."""
         if source == STDIN_SOURCE:
             raise ValueError("trees from standard input have no file to prune by")
-        q = sa.select(tasks.c.id, tasks.c.tree_id).where(tasks.c.source == source)
+        o, t = task_sources.c, tasks.c
         wanted = set(keep)
-        stale = [r.id for r in self._conn.execute(q) if r.tree_id not in wanted]
-        return self.remove_tasks(stale)
+        q = sa.select(o.tree_id, o.task_id).where(o.source == source)
+        stale = [(r.tree_id, r.task_id) for r in self._conn.execute(q) if r.tree_id not in wanted]
+        if not stale:
+            return []
+        self._conn.execute(
+            sa.delete(task_sources).where(o.source == source, o.tree_id == bindparam("b_t")),
+            [{"b_t": tree_id} for tree_id, _ in stale],
+        )
+        self.dirty = True
+        ids = sorted({task_id for _, task_id in stale})
+        held: dict[int, set[str]] = {i: set() for i in ids}
+        primary: dict[int, tuple[str, bool]] = {}
+        for chunk in _chunks(ids):
+            for r in self._conn.execute(
+                sa.select(o.task_id, o.source).where(o.task_id.in_(chunk))
+            ):
+                held[r.task_id].add(r.source)
+            for r in self._conn.execute(
+                sa.select(t.id, t.source, t.from_stdin).where(t.id.in_(chunk))
+            ):
+                primary[r.id] = (r.source, bool(r.from_stdin))
+        orphans = [i for i in ids if not held[i] and not primary[i][1]]
+        slots = [
+            _Slot(i, "", primary[i][0], {(src, "") for src in held[i]}, primary[i][1])
+            for i in ids
+            if i not in orphans
+        ]
+        self._set_primary(slots)
+        return self.remove_tasks(orphans)
 
     def put_vectors(
         self, method: str, model_id: int, task_ids: Sequence[int], vectors: np.ndarray
@@ -1198,6 +1351,16 @@ class Store:
         with self.snapshot() as r:
             return r.tasks_by_tree_id(tree_id)
 
+    def ids_by_content_hash(self, hashes: Sequence[str]) -> dict[str, int]:
+        """See :meth:`Reader.ids_by_content_hash`."""
+        with self.snapshot() as r:
+            return r.ids_by_content_hash(hashes)
+
+    def sources_of(self, task_id: int) -> list[str]:
+        """See :meth:`Reader.sources_of`."""
+        with self.snapshot() as r:
+            return r.sources_of(task_id)
+
     def models(self) -> list[StoredModel]:
         """See :meth:`Reader.models`."""
         with self.snapshot() as r:
@@ -1293,7 +1456,7 @@ class Store:
         with self.transaction() as tx:
             return tx.remove_tasks(task_ids)
 
-    def prune_source(self, source: str, keep: Collection[str]) -> list[int]:
+    def prune_source(self, source: str, keep: Collection[str] = ()) -> list[int]:
         """See :meth:`Transaction.prune_source`."""
         with self.transaction() as tx:
             return tx.prune_source(source, keep)

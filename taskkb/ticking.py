@@ -132,6 +132,14 @@ def _int_port(node: Node, key: str, default: int | None) -> int | None:
             return default
 
 
+def _first_port(node: Node, keys: Sequence[str]) -> str | None:
+    """The first of ``keys`` the node has."""
+    for key in keys:
+        if node.port(key) is not None:
+            return key
+    return None
+
+
 def _bool_literal(raw: str | None) -> bool | None:
     """BehaviorTree.CPP's ``convertFromString<bool>``; ``None`` when not a literal."""
     if raw is None:
@@ -594,23 +602,26 @@ class _ReactiveFallback(_Reactive):
 
 
 class _Parallel(_Sim):
-    """Parallel: ``success_count`` (default -1: all), ``failure_count`` (default 1);
-    v3's ``threshold`` = success count, failing once success is out of reach."""
+    """Parallel: ``success_count`` (default -1: all), ``failure_count`` (default 1); v3.8's
+    ``success_threshold``/``failure_threshold`` alike; early v3's ``threshold`` = success
+    count, failing once success is out of reach."""
 
     __slots__ = ("completed", "fail_raw", "failures", "succ_raw", "successes")
 
     def setup(self, outcomes: _OutcomeTable) -> None:
         n = len(self.children)
         node = self.node
+        succ = _first_port(node, ("success_count", "success_threshold"))
+        fail = _first_port(node, ("failure_count", "failure_threshold"))
         threshold = _int_port(node, "threshold", None)
-        if node.port("success_count") is None and threshold is not None:
+        if succ is None and threshold is not None:
             self.succ_raw = threshold
-            self.fail_raw = _int_port(node, "failure_count", None)
+            self.fail_raw = _int_port(node, fail, None) if fail else None
             if self.fail_raw is None:
                 self.fail_raw = max(1, n - self._resolve(threshold) + 1)
         else:
-            self.succ_raw = _int_port(node, "success_count", -1)
-            self.fail_raw = _int_port(node, "failure_count", 1)
+            self.succ_raw = _int_port(node, succ, -1) if succ else -1
+            self.fail_raw = _int_port(node, fail, 1) if fail else 1
         self.completed: set[int] = set()
         self.successes = 0
         self.failures = 0

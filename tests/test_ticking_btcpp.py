@@ -41,7 +41,14 @@ SCRIPT_ATTRS = ("_failureIf", "_successIf", "_skipIf", "_while")
 POST_ATTRS = ("_onSuccess", "_onFailure", "_post", "_onHalted")
 # Ports that feed a value out of a node, not into the control flow.
 OUTPUT_PORTS = frozenset({"value", "output_key"})
-SLEEP_MS = 30  # between root ticks while RUNNING; timers here fire after 1 ms
+# Nodes that tick other children while one is RUNNING. BehaviorTree.CPP's Sleep wakes the
+# tree before it clears its "waiting" flag, so how often those siblings are re-ticked while a
+# Sleep runs depends on thread timing there (Delay sets its flag first: deterministic).
+RETICKING = frozenset({"ReactiveSequence", "ReactiveFallback", "WhileDoElse", "Parallel",
+                       "ParallelAll"})
+TIMER_SLEEP_MS = 30  # between root ticks while RUNNING, for trees with timers (1 ms here)
+IDLE_SLEEP_MS = 1  # for trees without: nothing can wake them up early, so keep it short
+PREFIX_LEAVES = 40  # for runs that never end: the first leaf executions compared
 
 
 # --------------------------------------------------------------------------- preparing trees
@@ -70,6 +77,11 @@ def _ports_for_btcpp(node: Node) -> dict[str, str]:
     """The ports as BehaviorTree.CPP v4 takes them, with the simulator's time model."""
     cid = catalog.canonical_id(node.id)
     ports = dict(node.ports)
+    if cid == "Parallel":  # v3.8 spellings
+        for v3, v4 in (("success_threshold", "success_count"),
+                       ("failure_threshold", "failure_count")):
+            if v3 in ports and v4 not in ports:
+                ports[v4] = ports.pop(v3)
     if cid == "Parallel" and "threshold" in ports and "success_count" not in ports:
         threshold = _int(ports.pop("threshold"))
         if threshold is not None:  # v3: succeed at `threshold`, fail once out of reach
@@ -113,6 +125,12 @@ def exclusion(tree: Tree) -> str | None:
             return "non-built-in control or decorator"
         if cid in NOT_IN_BTCPP:
             return "not registered by BehaviorTree.CPP 4.8.2"
+    for path, node in tree.walk():
+        timed = catalog.canonical_id(node.id) == "Sleep" and node.port("msec") != "0"
+        if timed and any(
+            catalog.canonical_id(tree.node_at(path[:i]).id) in RETICKING for i in range(len(path))
+        ):
+            return "timing-dependent: Sleep under a node that re-ticks its siblings"
     for _, node in tree.walk():
         cid = catalog.canonical_id(node.id)
         if cid in ("SkipUnlessUpdated", "WaitValueUpdate", "WasEntryUpdated"):
@@ -164,31 +182,32 @@ class Harness:
         return bt.NodeStatus.SUCCESS if value else bt.NodeStatus.FAILURE
 
     def run(
-        self, xml: str, outcomes: Mapping[str, Sequence[bool]], *, limit: int,
+        self, xml: str, outcomes: Mapping[str, Sequence[bool]], *, limit: int, sleep_ms: int,
         max_root_ticks: int | None = None,
     ) -> tuple[str, list[str]]:
         """Build and run the tree; the final status name and the leaf paths in order.
 
         ``max_root_ticks=None`` uses ``tick_while_running()`` itself; otherwise the same
-        loop, bounded: ``tick_once()`` (a tick plus the re-ticks a wake-up signal asks for)
-        and, while RUNNING, ``sleep()`` (which a wake-up interrupts) -- exactly what
-        ``tickWhileRunning`` does between ticks.
+        loop, bounded (and stopped once more than ``limit`` leaves ran): ``tick_once()`` (a
+        tick plus the re-ticks a wake-up signal asks for) and, while RUNNING, ``sleep()``
+        (which a wake-up interrupts) -- exactly what ``tickWhileRunning`` does.
         """
         self.log, self.counts, self.outcomes = [], Counter(), outcomes
         self.limit, self.overflow = limit, False
         tree = self.factory.create_tree_from_text(xml)
         if max_root_ticks is None:
-            status = tree.tick_while_running(SLEEP_MS)
+            status = tree.tick_while_running(sleep_ms)
         else:
             status = tree.tick_once()
             rounds = 1
-            while status == bt.NodeStatus.RUNNING and rounds < max_root_ticks:
-                tree.sleep(SLEEP_MS)
+            while status == bt.NodeStatus.RUNNING and rounds < max_root_ticks and not (
+                self.overflow
+            ):
+                tree.sleep(sleep_ms)
                 status = tree.tick_once()
                 rounds += 1
             if status == bt.NodeStatus.RUNNING:
                 tree.halt_tree()
-                self.overflow = True
         return status.name, list(self.log)
 
 
@@ -216,32 +235,53 @@ def leaf_paths(tree: Tree) -> list[str]:
 
 @dataclass
 class Outcome:
-    compared: int = 0  # scenarios compared
-    skipped: int = 0  # scenarios the simulator truncates (BT.CPP would loop forever)
+    compared: int = 0  # scenarios compared to the end
+    prefixes: int = 0  # never-ending scenarios whose first leaf executions were compared
+    skipped: int = 0  # never-ending scenarios without leaf ticks to compare
     mismatches: list[str] = field(default_factory=list)
+
+
+def has_timers(tree: Tree) -> bool:
+    return any(catalog.canonical_id(n.id) in ("Delay", "Sleep") for _, n in tree.walk())
 
 
 def compare(
     harness: Harness, tree: Tree, xml: str, outcomes: dict[str, tuple[bool, ...]], *,
     bounded: bool, result: Outcome,
 ) -> None:
-    """Run one scenario in both and record the verdict."""
+    """Run one scenario in both and record the verdict.
+
+    A scenario the simulator cannot finish (a loop nothing ends) is compared on its first
+    ``PREFIX_LEAVES`` leaf executions: BehaviorTree.CPP must tick the same leaves first.
+    """
     sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
-    if sim.truncated:
-        result.skipped += 1
-        return
+    prefix = sim.truncated
+    if prefix:
+        sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=PREFIX_LEAVES)
+        if sim.limit != "max_leaf_ticks":
+            result.skipped += 1  # spins without ticking leaves
+            return
     scripted = {format_path(p) for p, n in tree.walk() if scripted_leaf(n)}
     expected = [format_path(p) for p in sim.executed if format_path(p) in scripted]
+    if prefix and not expected:
+        result.skipped += 1
+        return
     status, log = harness.run(
-        xml, outcomes, limit=len(expected) + 50,
-        max_root_ticks=sim.ticks + 50 if bounded else None,
+        xml, outcomes, limit=len(expected) if prefix else len(expected) + 50,
+        sleep_ms=TIMER_SLEEP_MS if has_timers(tree) else IDLE_SLEEP_MS,
+        max_root_ticks=sim.ticks + 50 if bounded or prefix else None,
     )
-    result.compared += 1
-    if status != sim.status.value or log != expected or harness.overflow:
+    if prefix:
+        result.prefixes += 1
+        ok = harness.overflow and log[: len(expected)] == expected
+    else:
+        result.compared += 1
+        ok = status == sim.status.value and log == expected and not harness.overflow
+    if not ok:
         result.mismatches.append(
-            f"{tree.id} outcomes={outcomes}: BT.CPP {status} {log[:40]}"
-            f"{' (overflow)' if harness.overflow else ''} vs run() {sim.status.value}"
-            f" {expected[:40]}"
+            f"{tree.id} outcomes={outcomes}{' (prefix)' if prefix else ''}: BT.CPP {status}"
+            f" {log[:40]}{' (overflow)' if harness.overflow else ''} vs run()"
+            f" {sim.status.value} {expected[:40]}"
         )
 
 
@@ -310,6 +350,9 @@ def _fixtures() -> dict[str, Node]:
         "parallel_default": ctl("Parallel", a, b, c),
         "parallel_counts": ctl("Parallel", a, b, c, success_count="2", failure_count="2"),
         "parallel_negative": ctl("Parallel", a, b, c, success_count="-2", failure_count="-1"),
+        "parallel_v38_thresholds": ctl(
+            "Parallel", a, b, c, success_threshold="2", failure_threshold="2"
+        ),
         "parallel_v3_threshold": ctl("Parallel", a, b, c, threshold="2"),
         "parallel_running_children": ctl(
             "Parallel", ctl("ReactiveSequence", k, ctl("SequenceWithMemory", a, b)),
@@ -379,7 +422,7 @@ def _fixtures() -> dict[str, Node]:
         "switch_default": ctl("Switch3", a, b, c, d, variable="x", case_1="1", case_2="2",
                               case_3="3"),
         "loop": ctl("ReactiveSequence", k, dec("LoopInt", a, queue="1;2;3")),
-        "sleep": ctl("ReactiveSequence", k, ctl("Sequence", builtin("Sleep", msec="20"), a)),
+        "sleep": ctl("Sequence", k, ctl("Sequence", builtin("Sleep", msec="20"), a)),
         "script_preconditions": ctl(
             "Sequence", act("a", _skipIf="true"), act("b", _failureIf="false"), c
         ),
@@ -426,7 +469,7 @@ def test_fixture_matches_btcpp(label: str) -> None:
     for outcomes in [*scenarios(paths, seed), *extra]:
         compare(harness, tree, xml, outcomes, bounded=False, result=result)
     assert not result.mismatches, "\n".join(result.mismatches)
-    assert result.compared >= 3, f"only {result.compared} scenarios compared"
+    assert result.compared + result.prefixes >= 3, f"only {result} compared"
 
 
 # --------------------------------------------------------------------------- the corpora
@@ -495,18 +538,18 @@ def test_corpus_trees_match_btcpp() -> None:
             except RuntimeError as exc:
                 excluded[_btcpp_reason(exc)] += 1
                 continue
-            before = (result.compared, result.skipped, len(result.mismatches))
+            before = (result.compared, result.prefixes, result.skipped, len(result.mismatches))
             paths = leaf_paths(tree)
             try:
                 for outcomes in scenarios(paths, int(tree.content_hash[:8], 16)):
                     compare(harness, tree, xml, outcomes, bounded=True, result=result)
             except RuntimeError as exc:  # an error BT.CPP raises while ticking
-                result.compared, result.skipped = before[0], before[1]
-                del result.mismatches[before[2]:]
+                result.compared, result.prefixes, result.skipped = before[:3]
+                del result.mismatches[before[3]:]
                 excluded[_btcpp_reason(exc)] += 1
                 continue
-            if result.compared == before[0]:
-                excluded["never terminates (the simulator hits its tick budget)"] += 1
+            if (result.compared, result.prefixes) == before[:2]:
+                excluded["spins without ticking a leaf"] += 1
             else:
                 compared_trees += 1
     qualifying = compared_trees + sum(excluded.values())
@@ -514,8 +557,9 @@ def test_corpus_trees_match_btcpp() -> None:
         f"{len(files)} files ({unreadable} unreadable), {trees_total} trees, {duplicates}"
         f" duplicates, {not_qualifying} with non-built-in controls/decorators"
         f" (top: {non_builtin_ids.most_common(6)}), {qualifying} qualifying:"
-        f" {compared_trees} compared in {result.compared} scenarios"
-        f" ({result.skipped} scenarios never terminate); excluded {dict(excluded)}"
+        f" {compared_trees} compared in {result.compared} scenarios run to the end and"
+        f" {result.prefixes} never-ending ones compared on their first {PREFIX_LEAVES} leaf"
+        f" ticks ({result.skipped} skipped); excluded {dict(excluded)}"
     )
     print(report)
     assert not result.mismatches, f"{len(result.mismatches)} mismatches:\n" + "\n".join(

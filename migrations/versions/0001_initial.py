@@ -1,4 +1,5 @@
-"""Initial schema: models, tasks, embeddings, sub-tree references, removals, meta.
+"""Initial schema: models, tasks and where they occur, embeddings, sub-tree references,
+removals, meta.
 
 Revision ID: 0001
 Revises:
@@ -50,6 +51,7 @@ def upgrade() -> None:
         sa.Column("canonical_json", sa.Text(), nullable=False),
         sa.Column("source_xml", sa.Text(), nullable=True),
         sa.Column("content_hash", sa.String(length=64), nullable=False),
+        sa.Column("from_stdin", sa.Boolean(), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_tasks")),
@@ -59,6 +61,21 @@ def upgrade() -> None:
     op.create_index(op.f("ix_tasks_tree_id"), "tasks", ["tree_id"])
     op.create_index(op.f("ix_tasks_category"), "tasks", ["category"])
     op.create_index(op.f("ix_tasks_source_tree_id"), "tasks", ["source", "tree_id"])
+
+    op.create_table(
+        "task_sources",
+        sa.Column("source", sa.String(), nullable=False),
+        sa.Column("tree_id", sa.String(), nullable=False),
+        sa.Column("task_id", sa.Integer(), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["task_id"],
+            ["tasks.id"],
+            name=op.f("fk_task_sources_task_id_tasks"),
+            ondelete="CASCADE",
+        ),
+        sa.PrimaryKeyConstraint("source", "tree_id", name=op.f("pk_task_sources")),
+    )
+    op.create_index(op.f("ix_task_sources_task_id"), "task_sources", ["task_id"])
 
     op.create_table(
         "embeddings",
@@ -112,5 +129,7 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    for table in ("removals", "subtree_refs", "embeddings", "tasks", "models", "meta"):
+    for table in (
+        "removals", "subtree_refs", "embeddings", "task_sources", "tasks", "models", "meta"
+    ):
         op.drop_table(table)

@@ -137,10 +137,13 @@ def read_text(
     """
     lim = _limits(limits)
     if fmt is None:
-        from taskkb.formats.safexml import sniff
+        from taskkb.formats.safexml import check_bytes, sniff
 
-        head = text[:4096].encode("utf-8", "replace") if isinstance(text, str) else text
-        fmt = sniff(bytes(head))
+        raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else bytes(text)
+        check_bytes(raw, source, lim)
+        if not raw.strip():
+            raise FormatError("empty file", source)
+        fmt = sniff(raw)
         if fmt is None:
             raise FormatError("neither XML nor JSON", source, 1)
     if fmt == "xml":

@@ -63,3 +63,7 @@ class EmbeddingMethod(Protocol):
     def embed(self, trees: Sequence[TreeLike]) -> EmbeddingBatch:
         """Embed a batch of trees (or nodes)."""
         ...
+
+    def embed_text(self, texts: Sequence[str]) -> np.ndarray:
+        """Embed free text (a query), ``(n, dim)``."""
+        ...

@@ -80,6 +80,10 @@ class SentenceMethod:
         notes = ("tick budget reached; sentence cut",) if execution.truncated else ()
         return self.separator.join(phrases), notes
 
+    def embed_text(self, texts: Sequence[str]):
+        """Free text encoded as a sentence, ``(n, dim)``."""
+        return self._enc().encode(list(texts))
+
     def embed(self, trees: Sequence[TreeLike]) -> EmbeddingBatch:
         """Embed a batch: one encoder call for all non-empty sentences."""
         import numpy as np

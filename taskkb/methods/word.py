@@ -206,6 +206,16 @@ class WordMethod:
         """Embed a single tree (a batch of one)."""
         return self.embed([tree])
 
+    def embed_text(self, texts: Sequence[str]):
+        """Free text as one action node would be: Eq. (1) over its words, ``(n, dim)``."""
+        import numpy as np
+
+        from taskkb.text import split_identifier
+
+        return np.vstack([self.phrase_vector(split_identifier(t)) for t in texts]).astype(
+            np.float32
+        )
+
     def phrase_vector(self, words: Sequence[str]):
         """Eq. (1) for one phrase: the mean of its known words' vectors (zeros if none)."""
         import numpy as np

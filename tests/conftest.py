@@ -1,0 +1,86 @@
+"""Shared pytest fixtures."""
+
+from __future__ import annotations
+
+# -- databases: SQLite files and a real PostgreSQL server ---------------------------------
+#
+# ``db_url`` runs a test once on a fresh SQLite file and once on a fresh PostgreSQL database.
+# The server is $TASKKB_TEST_PG_URL when set (.ci/run starts one with .ci/postgres.sh), else
+# a throwaway one started here by the same script for the session. Without PostgreSQL's
+# binaries the PostgreSQL runs are skipped, except under CI (env CI set), where they fail.
+import os
+import subprocess
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+PG_URL_ENV = "TASKKB_TEST_PG_URL"
+_PG_SCRIPT = Path(__file__).resolve().parents[1] / ".ci" / "postgres.sh"
+_PG_NO_BINARIES = 3  # exit code of `.ci/postgres.sh start --no-install` without binaries
+
+
+@pytest.fixture(scope="session")
+def pg_server_url() -> Iterator[str]:
+    """A PostgreSQL URL whose user may create databases (session-wide)."""
+    given = os.environ.get(PG_URL_ENV, "").strip()
+    if given:
+        yield given
+        return
+    proc = subprocess.run(
+        ["bash", str(_PG_SCRIPT), "start", "--no-install"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    if proc.returncode == _PG_NO_BINARIES:
+        message = f"PostgreSQL is not installed and {PG_URL_ENV} is not set"
+        if os.environ.get("CI"):
+            pytest.fail(f"{message} (CI: run `eval \"$(bash .ci/postgres.sh start)\"` first)")
+        pytest.skip(f"{message}: PostgreSQL store tests skipped")
+    if proc.returncode != 0:
+        pytest.fail(f"could not start a throwaway PostgreSQL: {proc.stderr.strip()[-2000:]}")
+    exported = dict(
+        line.removeprefix("export ").split("=", 1)
+        for line in proc.stdout.splitlines()
+        if line.startswith("export ")
+    )
+    try:
+        yield exported[PG_URL_ENV]
+    finally:
+        subprocess.run(
+            ["bash", str(_PG_SCRIPT), "stop", exported["TASKKB_TEST_PG_DIR"]],
+            capture_output=True,
+            timeout=60,
+            check=False,
+        )
+
+
+@pytest.fixture
+def pg_database_url(pg_server_url: str) -> Iterator[str]:
+    """A new, empty PostgreSQL database for one test, dropped afterwards."""
+    import sqlalchemy as sa
+
+    server = sa.engine.make_url(pg_server_url)
+    if server.drivername == "postgresql":
+        server = server.set(drivername="postgresql+psycopg")
+    name = f"taskkb_test_{uuid.uuid4().hex[:12]}"
+    admin = sa.create_engine(server, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
+    try:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+        yield server.set(database=name).render_as_string(hide_password=False)
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    finally:
+        admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A fresh database on each backend: a SQLite file in tmp_path, a PostgreSQL database."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'kb.sqlite'}"
+    return request.getfixturevalue("pg_database_url")

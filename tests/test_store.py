@@ -1,0 +1,630 @@
+"""The persistent store, on a real SQLite file and on a real PostgreSQL server.
+
+Most tests take ``db_url`` (tests/conftest.py): a fresh SQLite file and a fresh PostgreSQL
+database. Expected values come from the inputs (trees built here, vectors drawn here) or from
+the database read back with plain SQL, never from the store's own answers.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from taskkb.errors import TaskKBError
+from taskkb.store import (
+    SCHEMA_HEAD,
+    SQLITE_BUSY_TIMEOUT_MS,
+    AddOutcome,
+    EmbeddingRow,
+    Store,
+    TaskRecord,
+    metadata,
+    migrations_dir,
+    open_store,
+    resolve_url,
+    upgrade,
+)
+from taskkb.tree import Kind, Node, Tree
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLES = {"meta", "models", "tasks", "task_sources", "embeddings", "subtree_refs", "removals"}
+
+
+@dataclass(frozen=True)
+class Identity:
+    """A model identity as taskkb.encoders.identity.ModelIdentity has it."""
+
+    name: str
+    dim: int
+    checksum: str
+
+
+GLOVE = Identity("glove-test", 4, "a" * 64)
+
+
+def tree(tree_id: str, *actions: str, subtree: str | None = None) -> Tree:
+    """A Sequence of actions (and optionally a sub-tree reference)."""
+    kids = [Node(Kind.ACTION, a, ports={"target": a.lower()}) for a in actions]
+    if subtree is not None:
+        kids.append(Node(Kind.SUBTREE, subtree))
+    return Tree(tree_id, Node(Kind.SEQUENCE, "Sequence", children=tuple(kids)))
+
+
+def record(source: str, tree_id: str, *actions: str, **kw: object) -> TaskRecord:
+    t = tree(tree_id, *actions)
+    return TaskRecord.from_tree(t, source, source_xml=f"<root>{tree_id}</root>", **kw)  # type: ignore[arg-type]
+
+
+def sql_count(store: Store, table: str, where: str = "") -> int:
+    with store.engine.connect() as conn:
+        return int(conn.exec_driver_sql(f"SELECT count(*) FROM {table} {where}").scalar_one())
+
+
+@pytest.fixture
+def store(db_url: str) -> Store:
+    s = open_store(db_url)
+    yield s
+    s.close()
+
+
+# -- URLs ---------------------------------------------------------------------------------
+
+
+def test_resolve_url_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    monkeypatch.delenv("TASKKB_DB", raising=False)
+    assert resolve_url(None) == f"sqlite:///{tmp_path / 'xdg' / 'taskkb' / 'taskkb.sqlite'}"
+    monkeypatch.setenv("TASKKB_DB", str(tmp_path / "env.sqlite"))
+    assert resolve_url(None) == f"sqlite:///{tmp_path / 'env.sqlite'}"
+    monkeypatch.chdir(tmp_path)
+    assert resolve_url("rel/kb.db") == f"sqlite:///{tmp_path / 'rel' / 'kb.db'}"
+    assert resolve_url("postgresql+psycopg://u@h/db") == "postgresql+psycopg://u@h/db"
+    with pytest.raises(TaskKBError, match="not a database URL"):
+        resolve_url("://kb")
+    with pytest.raises(TaskKBError, match="no database driver"):
+        open_store("nonsense://kb")
+
+
+def test_bad_server_is_one_clear_error() -> None:
+    with pytest.raises(TaskKBError) as info:
+        open_store("postgresql+psycopg://someone:secret@127.0.0.1:1/nothing")
+    text = str(info.value)
+    assert "cannot open database" in text and "\n" not in text
+    assert "secret" not in text and "***" in text
+
+
+def test_sqlite_connection_settings(tmp_path: Path) -> None:
+    s = open_store(tmp_path / "kb.sqlite")
+    with s.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar_one() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar_one() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar_one() == SQLITE_BUSY_TIMEOUT_MS
+    s.close()
+
+
+# -- migrations ---------------------------------------------------------------------------
+
+
+def test_head_constant_matches_the_scripts() -> None:
+    from alembic.script import ScriptDirectory
+
+    from taskkb.store import alembic_config
+
+    assert ScriptDirectory.from_config(alembic_config()).get_current_head() == SCHEMA_HEAD
+    assert migrations_dir() == ROOT / "migrations"
+
+
+def test_first_use_creates_the_schema(db_url: str) -> None:
+    s = open_store(db_url)
+    insp = sa.inspect(s.engine)
+    assert TABLES | {"alembic_version"} <= set(insp.get_table_names())
+    with s.engine.connect() as conn:
+        version = conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar_one()
+        assert version == "0001"
+        assert conn.exec_driver_sql("SELECT id, revision FROM meta").all() == [(1, 0)]
+    assert s.count() == 0 and s.revision() == 0
+    s.close()
+
+
+def test_migrations_build_exactly_the_models(db_url: str) -> None:
+    """Alembic's autogenerate finds nothing to change: migration == taskkb.store.metadata."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    open_store(db_url).close()
+    engine = sa.create_engine(db_url)
+    with engine.connect() as conn:
+        ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+        assert compare_metadata(ctx, metadata) == []
+    engine.dispose()
+
+
+def test_upgrade_is_idempotent(db_url: str) -> None:
+    with pytest.raises(TaskKBError, match="taskkb db upgrade"):
+        open_store(db_url, migrate=False)
+    first = upgrade(db_url)
+    assert (first.before, first.after) == (None, SCHEMA_HEAD)
+    again = upgrade(db_url)
+    assert (again.before, again.after) == (SCHEMA_HEAD, SCHEMA_HEAD)
+    s = open_store(db_url, migrate=False)
+    assert s.count() == 0
+    assert sql_count(s, "meta") == 1  # the seed row was not inserted twice
+    s.close()
+
+
+def test_up_to_date_store_opens_without_alembic(db_url: str, tmp_path: Path) -> None:
+    open_store(db_url).close()
+    code = (
+        "import sys; from taskkb.store import open_store; s = open_store(sys.argv[1]);"
+        "print(s.count(), 'alembic' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, db_url],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    ).stdout.split()
+    assert out == ["0", "False"]
+
+
+def test_newer_schema_is_refused(db_url: str) -> None:
+    s = open_store(db_url)
+    with s.engine.begin() as conn:
+        conn.exec_driver_sql("UPDATE alembic_version SET version_num = '9999'")
+    s.close()
+    with pytest.raises(TaskKBError, match="newer than this taskkb"):
+        open_store(db_url)
+    with pytest.raises(TaskKBError, match="newer than this taskkb"):
+        upgrade(db_url)
+
+
+# -- tasks --------------------------------------------------------------------------------
+
+
+def test_record_from_tree_round_trips(store: Store) -> None:
+    t = tree("Weld", "Pick", "Weld", subtree="Inspect")
+    rec = TaskRecord.from_tree(
+        t, "a.xml", source_xml="<root/>", category="welding", tags=["x", "y"], meta={"k": [1]}
+    )
+    assert rec.content_hash == t.content_hash and rec.canonical_json == t.canonical_json()
+    [out] = store.add_tasks([rec])
+    got = store.get_task(out.task_id)
+    assert got is not None
+    assert got.tree() == t
+    assert (got.tree_id, got.source, got.category, got.tags, got.meta, got.source_xml) == (
+        "Weld", "a.xml", "welding", ("x", "y"), {"k": [1]}, "<root/>",
+    )
+    assert got.created_at.tzinfo is not None and got.created_at == got.updated_at
+
+
+def test_dedup_by_content(store: Store) -> None:
+    a = record("a.xml", "T", "Pick", "Place")
+    same_elsewhere = TaskRecord.from_tree(tree("T", "Pick", "Place"), "b.xml")
+    other = record("a.xml", "U", "Pick")
+    first = store.add_tasks([a, other, a])  # in-batch duplicate too
+    assert [o.status for o in first] == ["stored", "stored", "duplicate"]
+    assert first[2].task_id == first[0].task_id != first[1].task_id
+    second = store.add_tasks([same_elsewhere, other])
+    assert [(o.status, o.task_id) for o in second] == [
+        ("duplicate", first[0].task_id), ("duplicate", first[1].task_id),
+    ]
+    assert sql_count(store, "tasks") == 2 == store.count()
+
+
+def test_changed_content_updates_in_place(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    [old] = store.add_tasks([record("a.xml", "T", "Pick", "Place")])
+    with store.transaction() as tx:
+        tx.put_vectors("word", model.id, [old.task_id], np.ones((1, 4), np.float32))
+        tx.put_vectors("sentence", model.id, [old.task_id], np.ones((1, 4), np.float32))
+        tx.set_refs(old.task_id, {"Inspect": False})
+    before = store.get_task(old.task_id)
+    rev = store.revision()
+
+    changed = record("a.xml", "T", "Pick", "Place", "Inspect")
+    [out] = store.add_tasks([changed])
+    assert (out.status, out.task_id) == ("updated", old.task_id)
+    got = store.get_task(old.task_id)
+    assert got is not None and before is not None
+    assert got.content_hash == changed.content_hash != before.content_hash
+    assert got.canonical_json == changed.canonical_json
+    assert got.created_at == before.created_at and got.updated_at >= before.updated_at
+    # no stale rows, no stale vectors, no stale references
+    assert sql_count(store, "tasks") == 1
+    assert sql_count(store, "embeddings") == 0
+    assert sql_count(store, "subtree_refs") == 0
+    assert store.removed_since(rev).tolist() == [old.task_id]
+    # the old content is free again: storing it elsewhere is new, not a duplicate
+    [back] = store.add_tasks([TaskRecord.from_tree(tree("T", "Pick", "Place"), "b.xml")])
+    assert back.status == "stored"
+
+
+def test_changed_content_that_exists_elsewhere_drops_the_old_row(store: Store) -> None:
+    a1, b = store.add_tasks([record("a.xml", "T", "One"), record("b.xml", "T", "Two")])
+    [out] = store.add_tasks([TaskRecord.from_tree(tree("T", "Two"), "a.xml")])
+    assert (out.status, out.task_id, out.replaced) == ("duplicate", b.task_id, a1.task_id)
+    assert store.get_task(a1.task_id) is None
+    assert sql_count(store, "tasks") == 1
+    assert store.sources_of(b.task_id) == ["a.xml", "b.xml"]
+
+
+def test_content_shared_by_files_outlives_a_change_in_one(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    [w, w2] = store.add_tasks([record("a.xml", "T", "Old"), record("b.xml", "T", "Old")])
+    assert w2 == AddOutcome("duplicate", w.task_id)
+    assert store.sources_of(w.task_id) == ["a.xml", "b.xml"]
+    store.put_vectors("word", model.id, [w.task_id], np.ones((1, 4)))
+
+    [new] = store.add_tasks([record("a.xml", "T", "New")])  # b.xml still holds "Old"
+    assert new.status == "stored" and new.task_id != w.task_id
+    kept = store.get_task(w.task_id)
+    assert kept is not None and kept.content_hash == record("x", "T", "Old").content_hash
+    assert kept.source == "b.xml"  # its primary source moved to a file that still holds it
+    assert store.sources_of(w.task_id) == ["b.xml"]
+    assert store.sources_of(new.task_id) == ["a.xml"]
+    assert store.get_embeddings("word", model.id, [w.task_id])[0].tolist() == [w.task_id]
+    assert [t.id for t in store.find_tasks(source="a.xml")] == [new.task_id]
+
+    [last] = store.add_tasks([record("b.xml", "T", "Newer")])  # now nothing else holds it
+    assert (last.status, last.task_id) == ("updated", w.task_id)
+    assert sql_count(store, "embeddings") == 0
+
+
+def test_a_key_moving_in_one_batch_keeps_what_another_key_holds(store: Store) -> None:
+    w, x = store.add_tasks([record("a.xml", "T", "W"), record("c.xml", "T", "X")])
+    out = store.add_tasks([record("b.xml", "T", "W"), record("a.xml", "T", "X")])
+    assert out[0] == AddOutcome("duplicate", w.task_id)
+    assert out[1] == AddOutcome("duplicate", x.task_id)  # nothing replaced: b.xml holds W
+    assert store.sources_of(w.task_id) == ["b.xml"]
+    assert store.sources_of(x.task_id) == ["a.xml", "c.xml"]
+    assert sql_count(store, "tasks") == 2
+
+
+def test_content_read_from_stdin_is_kept(store: Store) -> None:
+    [w] = store.add_tasks([record("a.xml", "T", "Old")])
+    [dup] = store.add_tasks([record("-", "T", "Old")])
+    assert (dup.status, dup.task_id) == ("duplicate", w.task_id)
+    assert store.sources_of(w.task_id) == ["-", "a.xml"]
+    [new] = store.add_tasks([record("a.xml", "T", "New")])
+    assert new.status == "stored"
+    assert store.get_task(w.task_id) is not None
+    assert [t.id for t in store.find_tasks(source="-")] == [w.task_id]
+    assert store.prune_source("a.xml") == [new.task_id]
+    assert [t.id for t in store.find_tasks()] == [w.task_id]
+
+
+def test_hashes_moving_between_rows_in_one_batch(store: Store) -> None:
+    w, u = store.add_tasks([record("w.xml", "W", "H1"), record("u.xml", "U", "H2")])
+    h1 = tree("W", "H1")  # W's content now
+    batch = [
+        record("w.xml", "W", "H5"),  # W gives up H1's content...
+        TaskRecord("U", "u.xml", h1.canonical_json(), h1.content_hash),  # ...U takes it...
+        record("w.xml", "W", "H6"),  # ...and W changes again
+    ]
+    out = store.add_tasks(batch)
+    assert [o.status for o in out] == ["updated", "updated", "updated"]
+    assert [o.task_id for o in out] == [w.task_id, u.task_id, w.task_id]
+    with store.engine.connect() as conn:
+        rows = dict(conn.exec_driver_sql("SELECT id, content_hash FROM tasks").all())
+    assert rows == {w.task_id: batch[2].content_hash, u.task_id: h1.content_hash}
+
+
+def test_stdin_trees_are_never_updated_by_id(store: Store) -> None:
+    out = store.add_tasks([record("-", "Main", "A")])
+    out += store.add_tasks([record("-", "Main", "B")])
+    assert [o.status for o in out] == ["stored", "stored"]
+    assert store.count() == 2
+
+
+def test_find_and_get(store: Store) -> None:
+    out = store.add_tasks(
+        [
+            record("a.xml", "T", "A", category="cooking"),
+            record("b.xml", "T", "B", category="welding"),
+            record("b.xml", "U", "C", category="welding"),
+        ]
+    )
+    ids = [o.task_id for o in out]
+    assert [t.id for t in store.tasks_by_tree_id("T")] == ids[:2]
+    assert [t.id for t in store.find_tasks(category="welding")] == ids[1:]
+    assert [t.id for t in store.find_tasks(source="b.xml", tree_id="U")] == [ids[2]]
+    assert [t.id for t in store.get_tasks([ids[2], 10**6, ids[0]])] == [ids[2], ids[0]]
+    assert store.get_task(10**6) is None
+
+
+def test_prune_source(store: Store) -> None:
+    t, u, v = store.add_tasks(
+        [record("a.xml", "T", "A"), record("a.xml", "U", "B"), record("a.xml", "V", "C")]
+    )
+    store.add_tasks([record("b.xml", "V", "C")])  # b.xml holds V too
+    assert store.prune_source("a.xml", {"T"}) == [u.task_id]
+    assert [x.tree_id for x in store.find_tasks(source="a.xml")] == ["T"]
+    kept = store.get_task(v.task_id)
+    assert kept is not None and kept.source == "b.xml"
+    assert store.prune_source("a.xml") == [t.task_id]  # the file is gone
+    assert store.prune_source("a.xml") == []
+    with pytest.raises(ValueError):
+        store.prune_source("-", set())
+
+
+def test_remove_cascades(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    keep, gone = store.add_tasks([record("a.xml", "K", "A"), record("a.xml", "G", "B")])
+    with store.transaction() as tx:
+        tx.put_vectors("word", model.id, [keep.task_id, gone.task_id], np.eye(2, 4))
+        tx.set_refs_many({keep.task_id: ["X"], gone.task_id: {"X": False, "Y": True}})
+    rev = store.revision()
+    assert store.remove_task(gone.task_id) is True
+    assert store.remove_task(gone.task_id) is False
+    assert store.get_task(gone.task_id) is None
+    assert sql_count(store, "embeddings", f"WHERE task_id = {gone.task_id}") == 0
+    assert sql_count(store, "subtree_refs", f"WHERE task_id = {gone.task_id}") == 0
+    assert sql_count(store, "embeddings") == 1 and sql_count(store, "subtree_refs") == 1
+    assert store.removed_since(rev).tolist() == [gone.task_id]
+    # ids are never reused, even after deleting the highest one
+    [new] = store.add_tasks([record("a.xml", "N", "C")])
+    assert new.task_id > gone.task_id
+
+
+# -- transactions -------------------------------------------------------------------------
+
+
+def test_batch_fails_as_a_whole(store: Store) -> None:
+    good = [record("a.xml", f"T{i}", f"A{i}") for i in range(5)]
+    broken = TaskRecord(None, "a.xml", "{}", "f" * 64)  # type: ignore[arg-type]  # NOT NULL
+    rev = store.revision()
+    with pytest.raises(sa.exc.IntegrityError):
+        store.add_tasks([*good, broken])
+    assert sql_count(store, "tasks") == 0 and store.revision() == rev
+
+    # tasks + vectors of one batch: a bad vector row (unknown model) undoes the tasks too
+    model = store.get_or_create_model(GLOVE)
+    rev = store.revision()
+    with pytest.raises(sa.exc.IntegrityError), store.transaction() as tx:
+        out = tx.add_tasks(good)
+        ids = [o.task_id for o in out]
+        tx.put_vectors("word", model.id, ids, np.ones((5, 4)))
+        tx.put_vectors("word", model.id + 999, ids[-1:], np.ones((1, 4)))
+    assert sql_count(store, "tasks") == 0 and sql_count(store, "embeddings") == 0
+    assert store.revision() == rev
+
+    with pytest.raises(KeyboardInterrupt), store.transaction() as tx:
+        tx.add_tasks(good)
+        raise KeyboardInterrupt  # Ctrl-C mid-batch
+    assert sql_count(store, "tasks") == 0
+
+    assert [o.status for o in store.add_tasks(good)] == ["stored"] * 5  # the re-run
+
+
+def test_revision_counts_committed_changes(store: Store) -> None:
+    r0 = store.revision()
+    model = store.get_or_create_model(GLOVE)
+    r1 = store.revision()
+    assert r1 == r0 + 1
+    assert store.get_or_create_model(GLOVE) == model and store.revision() == r1
+    [a] = store.add_tasks([record("a.xml", "T", "A")])
+    r2 = store.revision()
+    assert r2 == r1 + 1
+    store.add_tasks([record("a.xml", "T", "A")])  # the same file again: nothing changed
+    with store.transaction():
+        pass
+    assert store.revision() == r2
+    store.put_vectors("word", model.id, [a.task_id], np.ones((1, 4)))
+    assert store.revision() == r2 + 1
+    assert store.embedding_stats("word", model.id).max_seq == r2 + 1
+    store.remove_task(a.task_id)
+    assert store.revision() == r2 + 2
+
+
+# -- models and vectors -------------------------------------------------------------------
+
+
+def test_models(store: Store) -> None:
+    a = store.get_or_create_model(GLOVE)
+    b = store.get_or_create_model(Identity(GLOVE.name, GLOVE.dim, "b" * 64))
+    assert a.id != b.id and (a.name, a.dim, a.checksum) == (GLOVE.name, 4, GLOVE.checksum)
+    assert store.models() == [a, b]
+    [t] = store.add_tasks([record("a.xml", "T", "A")])
+    with pytest.raises(ValueError, match="dim"):
+        store.put_vectors("word", a.id, [t.task_id], np.ones((1, 3)))
+
+
+def test_vectors_round_trip_bit_exactly(store: Store) -> None:
+    rng = np.random.default_rng(7)
+    n, d = 40, 4
+    model = store.get_or_create_model(GLOVE)
+    out = store.add_tasks([record("v.xml", f"T{i}", f"A{i}") for i in range(n)])
+    ids = [o.task_id for o in out]
+    x = rng.standard_normal((n, d)).astype(np.float32) * 1e3
+    x[0] = [np.float32(1e-45), -0.0, np.finfo(np.float32).max, np.finfo(np.float32).tiny]
+    x[1] = 0.0
+    store.put_embeddings(EmbeddingRow(i, "word", model.id, v) for i, v in zip(ids, x, strict=True))
+    got_ids, got = store.get_embeddings("word", model.id, ids[::-1])
+    assert got_ids.tolist() == ids and got.dtype == np.float32
+    assert np.array_equal(got.view(np.uint32), x.view(np.uint32))
+    [(it_ids, it_x)] = list(store.iter_embeddings("word", model.id))
+    assert it_ids.tolist() == ids and np.array_equal(it_x.view(np.uint32), x.view(np.uint32))
+    with store.engine.connect() as conn:
+        norms = dict(conn.exec_driver_sql("SELECT task_id, norm FROM embeddings").all())
+        blob = conn.exec_driver_sql(f"SELECT vector FROM embeddings WHERE task_id = {ids[2]}")
+        raw = bytes(blob.scalar_one())
+    expected = np.sqrt((x.astype(np.float64) ** 2).sum(axis=1))
+    assert [norms[i] for i in ids] == pytest.approx(expected.tolist(), rel=1e-12)
+    assert raw == x[2].astype("<f4").tobytes()  # float32, little-endian
+
+
+def test_put_replaces_the_vector_of_the_same_method_and_model(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    [t] = store.add_tasks([record("a.xml", "T", "A")])
+    store.put_vectors("word", model.id, [t.task_id], np.full((1, 4), 1.0))
+    store.put_vectors("sentence", model.id, [t.task_id], np.full((1, 4), 3.0))
+    rev = store.revision()
+    store.put_vectors("word", model.id, [t.task_id], np.full((1, 4), 2.0))
+    assert sql_count(store, "embeddings") == 2
+    assert store.get_embeddings("word", model.id, [t.task_id])[1].tolist() == [[2.0] * 4]
+    assert store.get_embeddings("sentence", model.id, [t.task_id])[1].tolist() == [[3.0] * 4]
+    [(new_ids, _)] = list(store.iter_embeddings("word", model.id, since=rev))
+    assert new_ids.tolist() == [t.task_id]
+    assert list(store.iter_embeddings("sentence", model.id, since=rev)) == []
+
+
+def test_iter_embeddings_in_chunks(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    out = store.add_tasks([record("c.xml", f"T{i}", f"A{i}") for i in range(25)])
+    ids = [o.task_id for o in out]
+    x = np.arange(100, dtype=np.float32).reshape(25, 4)
+    store.put_vectors("word", model.id, ids, x)
+    chunks = list(store.iter_embeddings("word", model.id, batch=7))
+    assert [len(c[0]) for c in chunks] == [7, 7, 7, 4]
+    assert np.concatenate([c[0] for c in chunks]).tolist() == ids
+    assert np.array_equal(np.concatenate([c[1] for c in chunks]), x)
+    tail = list(store.iter_embeddings("word", model.id, after_id=ids[19], batch=100))
+    assert [c[0].tolist() for c in tail] == [ids[20:]]
+    assert np.array_equal(tail[0][1], x[20:])
+    stats = store.embedding_stats("word", model.id)
+    assert (stats.count, stats.max_task_id) == (25, ids[-1])
+    assert store.max_embedding_id("word", model.id) == ids[-1]
+    assert list(store.iter_embeddings("sentence", model.id)) == []
+
+
+# -- sub-tree references ------------------------------------------------------------------
+
+
+def test_subtree_refs(store: Store) -> None:
+    a, b, c = store.add_tasks([record("a.xml", n, n) for n in ("A", "B", "C")])
+    with store.transaction() as tx:
+        tx.set_refs(a.task_id, ["Grasp", "Inspect"])
+        tx.set_refs(b.task_id, {"Grasp": True})
+    assert store.tasks_referring_to("Grasp") == [a.task_id, b.task_id]
+    assert store.tasks_referring_to("Grasp", unresolved_only=True) == [a.task_id]
+    assert store.unresolved_refs() == ["Grasp", "Inspect"]
+    store.set_refs(a.task_id, {"Grasp": True, "Inspect": True})  # "Grasp" arrived
+    assert store.unresolved_refs() == []
+    assert store.refs_of(a.task_id) == {"Grasp": True, "Inspect": True}
+    assert store.tasks_referring_to("Nothing") == [] and store.refs_of(c.task_id) == {}
+
+
+# -- concurrency --------------------------------------------------------------------------
+
+N_BATCHES, PER_BATCH = 20, 10
+
+
+def _writer(url: str, worker: int, barrier: Any) -> list[str]:
+    """One of two processes: batches half of its own trees, half shared with the other."""
+    barrier.wait(timeout=60)
+    s = open_store(url)  # both may find a brand-new database: migrations race too
+    model = s.get_or_create_model(GLOVE)
+    statuses: list[str] = []
+    for b in range(N_BATCHES):
+        batch = []
+        for i in range(PER_BATCH):
+            owner = worker if i % 2 else "shared"
+            batch.append(record(f"{owner}-{b}.xml", f"T{i}", f"{owner}", f"B{b}", f"I{i}"))
+        with s.transaction() as tx:
+            out = tx.add_tasks(batch)
+            fresh = [o.task_id for o in out if o.status != "duplicate"]
+            tx.put_vectors("word", model.id, fresh, np.ones((len(fresh), 4)))
+        statuses += [o.status for o in out]
+    s.close()
+    return statuses
+
+
+def test_two_processes_write_at_once(db_url: str) -> None:
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Manager() as manager, ctx.Pool(2) as pool:
+        barrier = manager.Barrier(2)
+        results = pool.starmap(_writer, [(db_url, 0, barrier), (db_url, 1, barrier)], 1)
+    shared = N_BATCHES * PER_BATCH // 2
+    own = N_BATCHES * (PER_BATCH - PER_BATCH // 2)
+    expected = shared + 2 * own
+    stored = sum(r.count("stored") for r in results)
+    duplicates = sum(r.count("duplicate") for r in results)
+    assert (stored, duplicates) == (expected, shared)  # each shared tree stored exactly once
+    s = open_store(db_url)
+    assert sql_count(s, "tasks") == expected
+    assert sql_count(s, "embeddings") == expected
+    assert sql_count(s, "models") == 1
+    s.close()
+
+
+# -- an installed wheel -------------------------------------------------------------------
+
+
+def test_installed_wheel_migrates_a_new_store(tmp_path: Path) -> None:
+    """Build the wheel, install it in a fresh venv and open a store from elsewhere."""
+    src = tmp_path / "src"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for name in ("taskkb", "migrations"):
+        shutil.copytree(ROOT / name, src / name, ignore=ignore)
+    shutil.copy2(ROOT / "pyproject.toml", src)
+    for name in ("README.md", "LICENSE"):
+        if (ROOT / name).exists():
+            shutil.copy2(ROOT / name, src)
+    if not (src / "README.md").exists():  # pyproject.toml names one
+        (src / "README.md").write_text("taskkb\n")
+    dist = tmp_path / "dist"
+    pip = [sys.executable, "-m", "pip", "-q", "--disable-pip-version-check"]
+    subprocess.run(
+        [*pip, "wheel", str(src), "--no-deps", "--no-build-isolation", "-w", str(dist)],
+        check=True,
+        cwd=tmp_path,
+        capture_output=True,
+    )
+    [wheel] = dist.glob("taskkb-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    expected = {f"taskkb/{p.relative_to(ROOT / 'taskkb').as_posix()}" for p in
+                (ROOT / "taskkb").rglob("*.py") if "__pycache__" not in p.parts}
+    expected |= {f"taskkb/migrations/{p.relative_to(ROOT / 'migrations').as_posix()}" for p in
+                 (ROOT / "migrations").rglob("*") if p.suffix in (".py", ".mako")
+                 and "__pycache__" not in p.parts}
+    missing = sorted(expected - names)
+    assert not missing, f"not in the wheel (list the package in pyproject.toml): {missing}"
+
+    venv = tmp_path / "venv"
+    subprocess.run(
+        [sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)],
+        check=True,
+    )
+    python = venv / "bin" / "python"
+    subprocess.run(
+        [*pip, "--python", str(python), "install", "--no-deps", "--no-index", str(wheel)],
+        check=True,
+        capture_output=True,
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    code = (
+        "import json, sys, sqlalchemy as sa, taskkb\n"
+        "from taskkb.store import open_store, migrations_dir, TaskRecord\n"
+        "s = open_store(sys.argv[1])\n"
+        "out = s.add_tasks([TaskRecord('T', 'a.xml', '{}', 'ab' * 32)])\n"
+        "print(json.dumps({'pkg': taskkb.__file__, 'mig': str(migrations_dir()),\n"
+        "  'tables': sa.inspect(s.engine).get_table_names(), 'status': out[0].status}))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "TASKKB_DB")}
+    proc = subprocess.run(
+        [str(python), "-c", code, "kb.sqlite"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert Path(got["pkg"]).is_relative_to(venv) and Path(got["mig"]).is_relative_to(venv)
+    assert TABLES | {"alembic_version"} <= set(got["tables"])
+    assert got["status"] == "stored" and (elsewhere / "kb.sqlite").is_file()
