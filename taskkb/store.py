@@ -1014,10 +1014,15 @@ class Transaction(Reader):
             if slot.values["source"] not in holders:
                 slot.values["source"] = slot.source = min(holders)
         if live:
-            ins = sa.insert(tasks).returning(t.id, sort_by_parameter_order=True)
-            new_ids = self._conn.execute(ins, [slot.values for slot in live]).scalars().all()
-            for slot, new_id in zip(live, new_ids, strict=True):
-                slot.id = int(new_id)
+            # A plain executemany, then the ids by content hash (unique): much faster than
+            # INSERT ... RETURNING in parameter order, which SQLite runs one row at a time.
+            self._conn.execute(sa.insert(tasks), [slot.values for slot in live])
+            new_ids: dict[str, int] = {}
+            for chunk in _chunks([slot.hash for slot in live]):
+                q = sa.select(t.content_hash, t.id).where(t.content_hash.in_(chunk))
+                new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
+            for slot in live:
+                slot.id = new_ids[slot.hash]
         if moved:
             self._conn.execute(
                 sa.insert(task_sources),

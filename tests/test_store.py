@@ -294,6 +294,46 @@ def test_a_key_moving_in_one_batch_keeps_what_another_key_holds(store: Store) ->
     assert sql_count(store, "tasks") == 2
 
 
+def test_random_batches_agree_with_a_plain_model(store: Store) -> None:
+    """Whatever the order: every file's current tree and every tree read from stdin is
+    stored, once, and nothing else is."""
+    import random
+
+    rng = random.Random(3)
+    files: dict[tuple[str, str], str] = {}  # (file, tree ID) -> content hash, as last read
+    stdin: set[str] = set()
+    for _ in range(40):
+        batch = []
+        for _ in range(rng.randint(1, 6)):
+            src = rng.choice(["a.xml", "b.xml", "c.xml", "-"])
+            rec = record(src, rng.choice("TU"), rng.choice("PQR"))
+            batch.append(rec)
+            if src == "-":
+                stdin.add(rec.content_hash)
+            else:
+                files[(src, rec.tree_id)] = rec.content_hash
+        out = store.add_tasks(batch)
+        with store.engine.connect() as conn:
+            stored = dict(conn.exec_driver_sql("SELECT id, content_hash FROM tasks").all())
+            keys = {
+                (src, tid): stored[i]
+                for src, tid, i in conn.exec_driver_sql(
+                    "SELECT source, tree_id, task_id FROM task_sources"
+                )
+            }
+            pinned = {
+                h for i, h in stored.items()
+                if store.sources_of(i)[:1] == ["-"]
+            }
+        assert keys == files
+        assert pinned == stdin
+        assert set(stored.values()) == set(files.values()) | stdin
+        assert len(stored) == len(set(stored.values()))
+        for rec, o in zip(batch, out, strict=True):  # each outcome names the record's content
+            if rec.source == "-" or files[(rec.source, rec.tree_id)] == rec.content_hash:
+                assert stored[o.task_id] == rec.content_hash
+
+
 def test_content_read_from_stdin_is_kept(store: Store) -> None:
     [w] = store.add_tasks([record("a.xml", "T", "Old")])
     [dup] = store.add_tasks([record("-", "T", "Old")])
