@@ -16,6 +16,19 @@
 #   Exit status 3: no binaries and --no-install.
 # stop DIR
 #   Stops the server started in DIR and deletes DIR (only a directory this script made).
+# Sourced (`source .ci/postgres.sh`): starts a server, exports the two variables into the
+#   sourcing shell, and sets that shell's EXIT trap to stop it.
+
+if [[ "${BASH_SOURCE[0]}" != "$0" ]]; then
+    _taskkb_pg_script="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/postgres.sh"
+    _taskkb_pg_env="$(bash "$_taskkb_pg_script" start)" || return 1
+    eval "$_taskkb_pg_env"
+    # shellcheck disable=SC2064  # expand the script's path now
+    trap "bash '$_taskkb_pg_script' stop \"\$TASKKB_TEST_PG_DIR\" || true" EXIT
+    unset _taskkb_pg_env _taskkb_pg_script
+    return 0
+fi
+
 set -euo pipefail
 
 MARKER=".taskkb-throwaway-postgres"

@@ -180,18 +180,21 @@ class KnowledgeBase:
     # -- reading files -----------------------------------------------------------------
 
     def _read(self, source: Any) -> tuple[Document, str | None]:
-        from taskkb.formats import read_file, read_text
-        from taskkb.formats.safexml import DEFAULT_LIMITS
+        """A file (or stdin) read once: its document and its text as given."""
+        from taskkb.formats import DEFAULT_LIMITS, read_text
+        from taskkb.formats.safexml import read_bounded
         from taskkb.sources import read_stdin
 
         if source.path is None:
             data = read_stdin(DEFAULT_LIMITS.max_bytes)
             doc = read_text(data, source=source.name)
         else:
-            doc = read_file(source.path)
-            data = source.path.read_bytes()
+            data = read_bounded(source.path, DEFAULT_LIMITS)
+            suffix = source.path.suffix.lower()
+            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
+            doc = read_text(data, source=source.name, fmt=fmt, base_dir=source.path.parent)
         try:
-            text = data.decode("utf-8") if isinstance(data, bytes) else data
+            text = data.decode("utf-8")
         except UnicodeDecodeError:
             text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
         return doc, text

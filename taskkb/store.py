@@ -6,22 +6,31 @@ in a checkout); :func:`open_store` applies them on first use and :func:`upgrade`
 
 The store is thin: it keeps what the knowledge base computes (trees as canonical JSON, vectors
 as float32 bytes) and knows nothing about embedding. Written with SQLAlchemy Core rather than
-the ORM because everything here moves in batches (``executemany``/"insertmanyvalues", keyset
-pages of blobs read straight into numpy); an identity map and unit of work would only add
-per-row cost, and the public API is plain frozen dataclasses either way.
+the ORM because everything here moves in batches (``executemany``, keyset pages of blobs
+read straight into numpy); an identity map and unit of work would only add per-row cost, and
+the public API is plain frozen dataclasses either way.
+
+Content is stored once (``tasks.content_hash`` is unique); ``task_sources`` records every
+(file, tree ID) that holds it. Re-reading a file whose tree changed moves that key to the new
+content; the old task is updated in place, or deleted, only when nothing else holds it.
+
+Catching up (for an index): ``iter_embeddings(..., since=rev)`` gives every vector written
+after revision ``rev`` (new tasks, and tasks whose vectors were replaced), and
+``removed_since(rev)`` every task whose vectors were dropped (removed, or content replaced).
+Remove the latter and the ids of the former, then add the former.
 
 Writers. Every write runs in a :meth:`Store.transaction`, which first takes the store's
 writer lock and bumps the one-row ``meta.revision`` counter (``BEGIN IMMEDIATE`` on SQLite,
 the ``meta`` row lock on other databases), so concurrent writers are serialised and each
 write sees the others' committed rows. A transaction that changed nothing is rolled back, so
 the revision counts only real changes. Rows written by a transaction carry its revision in
-``seq`` (embeddings, removals), which lets an index notice and catch up with any process's
-writes cheaply: compare :meth:`Store.revision` with the manifest's, then read
-:meth:`Store.removed_since` and the embeddings whose ``seq`` is newer.
+``seq`` (embeddings, removals), so comparing :meth:`Store.revision` with an index manifest's is
+the one cheap query that tells whether any process wrote since.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import os
@@ -468,21 +477,33 @@ def _migrate(engine: Engine, url: str) -> UpgradeResult:
     cfg = alembic_config()
     script = ScriptDirectory.from_config(cfg)
     head = script.get_current_head()
-    with engine.execution_options(**{_WRITE: True}).connect() as conn, conn.begin():
-        if conn.dialect.name == "postgresql":
-            conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK})
-        before = _schema_version(conn)
-        if before is not None:
-            try:
-                script.get_revision(before)
-            except CommandError:
-                raise TaskKBError(
-                    f"database {display_url(url)} has schema revision {before!r}, newer than "
-                    f"this taskkb (which knows up to {head!r}): upgrade taskkb"
-                ) from None
-        if before != head:
-            cfg.attributes["connection"] = conn
-            command.upgrade(cfg, "head")
+    with engine.execution_options(**{_WRITE: True}).connect() as conn:
+        sqlite = conn.dialect.name == "sqlite"
+        if sqlite:  # batch migrations copy tables: no cascades meanwhile (not settable in a tx)
+            conn.connection.driver_connection.execute("PRAGMA foreign_keys = OFF")
+        try:
+            with conn.begin():
+                if conn.dialect.name == "postgresql":
+                    conn.execute(
+                        sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK}
+                    )
+                before = _schema_version(conn)
+                if before is not None:
+                    try:
+                        script.get_revision(before)
+                    except CommandError:
+                        raise TaskKBError(
+                            f"database {display_url(url)} has schema revision {before!r}, newer"
+                            f" than this taskkb (which knows up to {head!r}): upgrade taskkb"
+                        ) from None
+                if before != head:
+                    cfg.attributes["connection"] = conn
+                    command.upgrade(cfg, "head")
+                    if sqlite and conn.exec_driver_sql("PRAGMA foreign_key_check").first():
+                        raise TaskKBError("the migration left rows breaking foreign keys")
+        finally:
+            if sqlite:
+                conn.connection.driver_connection.execute("PRAGMA foreign_keys = ON")
     return UpgradeResult(before, head or "")
 
 
@@ -589,6 +610,39 @@ def _vectors(blobs: Sequence[bytes], context: str) -> np.ndarray:
     return np.frombuffer(buf, dtype="<f4").reshape(len(blobs), width // 4).astype(
         np.float32, copy=False
     )
+
+
+@functools.lru_cache(maxsize=16)  # a batch's rows share one timestamp
+def _sqlite_datetime(value: datetime) -> str:
+    """What SQLAlchemy's SQLite ``DateTime`` stores (naive UTC, microseconds always)."""
+    return value.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
+
+
+_SQLITE_BIND: dict[type, Any] = {JSON: json.dumps, DateTime: _sqlite_datetime, Boolean: int}
+
+
+def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
+    """A bulk INSERT. On SQLite it goes straight to the driver's ``executemany`` (values
+    converted as SQLAlchemy's types would), which is about three times faster for the
+    thousand-row batches of an ingest; elsewhere it is SQLAlchemy's own executemany."""
+    if not rows:
+        return
+    if conn.dialect.name != "sqlite":
+        conn.execute(sa.insert(table), list(rows))
+        return
+    cols = list(rows[0])
+    convert = [
+        (i, f) for i, c in enumerate(cols) if (f := _SQLITE_BIND.get(type(table.c[c].type)))
+    ]
+    params = []
+    for row in rows:
+        values = [row[c] for c in cols]
+        for i, f in convert:
+            if values[i] is not None:
+                values[i] = f(values[i])
+        params.append(tuple(values))
+    sql = f"INSERT INTO {table.name} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})"
+    conn.exec_driver_sql(sql, params)
 
 
 Key = tuple[str, str]  # (source file, tree ID)
@@ -1004,19 +1058,21 @@ class Transaction(Reader):
         dropped = [r.id for _, _, r in plan if r is not None and r.id is not None]
         if dropped:
             self.remove_tasks(dropped)
-        if updated:
-            self._update_in_place(updated)
         live = [slot for slot in new_slots if not slot.dropped]
-        for slot in live:
+        for slot in [*live, *updated.values()]:  # name a source that holds the content now
             assert slot.values is not None
-            slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
             holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
             if slot.values["source"] not in holders:
                 slot.values["source"] = slot.source = min(holders)
+        if updated:
+            self._update_in_place(updated)
+        for slot in live:
+            assert slot.values is not None
+            slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
         if live:
             # A plain executemany, then the ids by content hash (unique): much faster than
             # INSERT ... RETURNING in parameter order, which SQLite runs one row at a time.
-            self._conn.execute(sa.insert(tasks), [slot.values for slot in live])
+            _insert_rows(self._conn, tasks, [slot.values or {} for slot in live])
             new_ids: dict[str, int] = {}
             for chunk in _chunks([slot.hash for slot in live]):
                 q = sa.select(t.content_hash, t.id).where(t.content_hash.in_(chunk))
@@ -1024,8 +1080,9 @@ class Transaction(Reader):
             for slot in live:
                 slot.id = new_ids[slot.hash]
         if moved:
-            self._conn.execute(
-                sa.insert(task_sources),
+            _insert_rows(
+                self._conn,
+                task_sources,
                 [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id} for k in moved],
             )
         live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
@@ -1080,6 +1137,48 @@ class Transaction(Reader):
                 changes,
             )
             self.dirty = True
+
+    def replace_content(
+        self, task_id: int, canonical_json: str, content_hash: str
+    ) -> AddOutcome:
+        """Give a stored task new content for every file holding it (e.g. its sub-trees were
+        resolved since): ``"updated"`` in place (same id; vectors and references dropped),
+        ``"duplicate"`` when nothing changed, or, when that content is stored already as
+        another task, ``"duplicate"`` of it with this one merged into it (``replaced``)."""
+        t = tasks.c
+        row = self._conn.execute(
+            sa.select(t.content_hash, t.from_stdin).where(t.id == task_id)
+        ).first()
+        if row is None:
+            raise ValueError(f"no task {task_id}")
+        if row.content_hash == content_hash:
+            return AddOutcome("duplicate", task_id)
+        other = self._conn.execute(
+            sa.select(t.id, t.from_stdin).where(t.content_hash == content_hash)
+        ).first()
+        if other is not None:
+            self._conn.execute(
+                sa.update(task_sources)
+                .where(task_sources.c.task_id == task_id)
+                .values(task_id=other.id)
+            )
+            if row.from_stdin and not other.from_stdin:
+                self._conn.execute(
+                    sa.update(tasks).where(t.id == other.id).values(from_stdin=True)
+                )
+            self.remove_tasks([task_id])
+            return AddOutcome("duplicate", int(other.id), task_id)
+        self._conn.execute(
+            sa.update(tasks)
+            .where(t.id == task_id)
+            .values(canonical_json=canonical_json, content_hash=content_hash,
+                    updated_at=_utcnow())
+        )
+        self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id == task_id))
+        self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id == task_id))
+        self._log_removals([task_id])
+        self.dirty = True
+        return AddOutcome("updated", task_id)
 
     def _log_removals(self, task_ids: Sequence[int]) -> None:
         if task_ids:
@@ -1188,7 +1287,7 @@ class Transaction(Reader):
             }
             for tid in order
         ]
-        self._conn.execute(sa.insert(embeddings), rows)
+        _insert_rows(self._conn, embeddings, rows)
         self.dirty = True
         return len(rows)
 

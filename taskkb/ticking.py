@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 DEFAULT_MAX_TICKS = 10_000
-DEFAULT_MAX_LEAF_TICKS = 100_000
+DEFAULT_MAX_LEAF_TICKS = 10_000
 # Node ticks (all kinds) allowed per leaf tick allowed: a guard against loops that tick no
 # leaf inside one root tick (none is known; this keeps the run finite whatever happens).
 _NODE_TICKS_PER_LEAF_TICK = 64

@@ -13,8 +13,10 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 import zipfile
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -201,10 +203,13 @@ def test_record_from_tree_round_trips(store: Store) -> None:
         t, "a.xml", source_xml="<root/>", category="welding", tags=["x", "y"], meta={"k": [1]}
     )
     assert rec.content_hash == t.content_hash and rec.canonical_json == t.canonical_json()
+    before = datetime.now(UTC)
     [out] = store.add_tasks([rec])
+    after = datetime.now(UTC)
     got = store.get_task(out.task_id)
     assert got is not None
     assert got.tree() == t
+    assert before <= got.created_at <= after
     assert (got.tree_id, got.source, got.category, got.tags, got.meta, got.source_xml) == (
         "Weld", "a.xml", "welding", ("x", "y"), {"k": [1]}, "<root/>",
     )
@@ -223,6 +228,8 @@ def test_dedup_by_content(store: Store) -> None:
         ("duplicate", first[0].task_id), ("duplicate", first[1].task_id),
     ]
     assert sql_count(store, "tasks") == 2 == store.count()
+    found = store.ids_by_content_hash([a.content_hash, "0" * 64])
+    assert found == {a.content_hash: first[0].task_id}
 
 
 def test_changed_content_updates_in_place(store: Store) -> None:
@@ -284,6 +291,33 @@ def test_content_shared_by_files_outlives_a_change_in_one(store: Store) -> None:
     assert sql_count(store, "embeddings") == 0
 
 
+def test_replace_content_changes_the_task_for_every_file(store: Store) -> None:
+    model = store.get_or_create_model(GLOVE)
+    w, _ = store.add_tasks([record("a.xml", "T", "Old"), record("b.xml", "T", "Old")])
+    other = store.add_tasks([record("c.xml", "T", "Other")])[0]
+    store.put_vectors("word", model.id, [w.task_id], np.ones((1, 4)))
+    new = tree("T", "Resolved")
+    with store.transaction() as tx:
+        out = tx.replace_content(w.task_id, new.canonical_json(), new.content_hash)
+        assert out == AddOutcome("updated", w.task_id)
+        same = tx.replace_content(w.task_id, new.canonical_json(), new.content_hash)
+        assert same == AddOutcome("duplicate", w.task_id)
+    got = store.get_task(w.task_id)
+    assert got is not None and got.tree() == new
+    assert store.sources_of(w.task_id) == ["a.xml", "b.xml"]
+    assert sql_count(store, "embeddings") == 0
+    # becoming a copy of another task merges the two
+    o = store.get_task(other.task_id)
+    assert o is not None
+    with store.transaction() as tx:
+        merged = tx.replace_content(w.task_id, o.canonical_json, o.content_hash)
+    assert merged == AddOutcome("duplicate", other.task_id, w.task_id)
+    assert store.get_task(w.task_id) is None
+    assert store.sources_of(other.task_id) == ["a.xml", "b.xml", "c.xml"]
+    with pytest.raises(ValueError), store.transaction() as tx:
+        tx.replace_content(10**6, "{}", "0" * 64)
+
+
 def test_a_key_moving_in_one_batch_keeps_what_another_key_holds(store: Store) -> None:
     w, x = store.add_tasks([record("a.xml", "T", "W"), record("c.xml", "T", "X")])
     out = store.add_tasks([record("b.xml", "T", "W"), record("a.xml", "T", "X")])
@@ -321,10 +355,10 @@ def test_random_batches_agree_with_a_plain_model(store: Store) -> None:
                     "SELECT source, tree_id, task_id FROM task_sources"
                 )
             }
-            pinned = {
-                h for i, h in stored.items()
-                if store.sources_of(i)[:1] == ["-"]
-            }
+            primary = dict(conn.exec_driver_sql("SELECT id, source FROM tasks").all())
+        holders = {i: store.sources_of(i) for i in stored}
+        pinned = {h for i, h in stored.items() if holders[i][:1] == ["-"]}
+        assert all(primary[i] in holders[i] for i in stored)  # tasks.source still holds it
         assert keys == files
         assert pinned == stdin
         assert set(stored.values()) == set(files.values()) | stdin
@@ -563,9 +597,10 @@ def test_subtree_refs(store: Store) -> None:
 N_BATCHES, PER_BATCH = 20, 10
 
 
-def _writer(url: str, worker: int, barrier: Any) -> list[str]:
+def _writer(url: str, worker: int, barrier: Any) -> tuple[list[str], float, float]:
     """One of two processes: batches half of its own trees, half shared with the other."""
     barrier.wait(timeout=60)
+    started = time.time()
     s = open_store(url)  # both may find a brand-new database: migrations race too
     model = s.get_or_create_model(GLOVE)
     statuses: list[str] = []
@@ -580,14 +615,16 @@ def _writer(url: str, worker: int, barrier: Any) -> list[str]:
             tx.put_vectors("word", model.id, fresh, np.ones((len(fresh), 4)))
         statuses += [o.status for o in out]
     s.close()
-    return statuses
+    return statuses, started, time.time()
 
 
 def test_two_processes_write_at_once(db_url: str) -> None:
     ctx = multiprocessing.get_context("spawn")
     with ctx.Manager() as manager, ctx.Pool(2) as pool:
         barrier = manager.Barrier(2)
-        results = pool.starmap(_writer, [(db_url, 0, barrier), (db_url, 1, barrier)], 1)
+        runs = pool.starmap(_writer, [(db_url, 0, barrier), (db_url, 1, barrier)], 1)
+    results = [statuses for statuses, _, _ in runs]
+    assert max(start for _, start, _ in runs) < min(end for _, _, end in runs)  # overlapped
     shared = N_BATCHES * PER_BATCH // 2
     own = N_BATCHES * (PER_BATCH - PER_BATCH // 2)
     expected = shared + 2 * own

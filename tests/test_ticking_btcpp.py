@@ -14,6 +14,7 @@ refuses or whose flow depends on blackboard values counted by reason.
 
 from __future__ import annotations
 
+import faulthandler
 import random
 import re
 from collections import Counter
@@ -48,7 +49,7 @@ RETICKING = frozenset({"ReactiveSequence", "ReactiveFallback", "WhileDoElse", "P
                        "ParallelAll"})
 TIMER_SLEEP_MS = 30  # between root ticks while RUNNING, for trees with timers (1 ms here)
 IDLE_SLEEP_MS = 1  # for trees without: nothing can wake them up early, so keep it short
-PREFIX_LEAVES = 40  # for runs that never end: the first leaf executions compared
+PREFIX_LEAVES = 40  # a never-ending scenario keeps its outcomes for this many leaf ticks
 
 
 # --------------------------------------------------------------------------- preparing trees
@@ -188,7 +189,7 @@ class Harness:
         """Build and run the tree; the final status name and the leaf paths in order.
 
         ``max_root_ticks=None`` uses ``tick_while_running()`` itself; otherwise the same
-        loop, bounded (and stopped once more than ``limit`` leaves ran): ``tick_once()`` (a
+        loop, bounded: ``tick_once()`` (a
         tick plus the re-ticks a wake-up signal asks for) and, while RUNNING, ``sleep()``
         (which a wake-up interrupts) -- exactly what ``tickWhileRunning`` does.
         """
@@ -200,14 +201,13 @@ class Harness:
         else:
             status = tree.tick_once()
             rounds = 1
-            while status == bt.NodeStatus.RUNNING and rounds < max_root_ticks and not (
-                self.overflow
-            ):
+            while status == bt.NodeStatus.RUNNING and rounds < max_root_ticks:
                 tree.sleep(sleep_ms)
                 status = tree.tick_once()
                 rounds += 1
             if status == bt.NodeStatus.RUNNING:
                 tree.halt_tree()
+                self.overflow = True
         return status.name, list(self.log)
 
 
@@ -236,8 +236,8 @@ def leaf_paths(tree: Tree) -> list[str]:
 @dataclass
 class Outcome:
     compared: int = 0  # scenarios compared to the end
-    prefixes: int = 0  # never-ending scenarios whose first leaf executions were compared
-    skipped: int = 0  # never-ending scenarios without leaf ticks to compare
+    patched: int = 0  # of which: never-ending scenarios made to end (see compare())
+    skipped: int = 0  # never-ending scenarios no leaf outcome can end
     mismatches: list[str] = field(default_factory=list)
 
 
@@ -245,43 +245,57 @@ def has_timers(tree: Tree) -> bool:
     return any(catalog.canonical_id(n.id) in ("Delay", "Sleep") for _, n in tree.walk())
 
 
+def ending(
+    tree: Tree, outcomes: dict[str, tuple[bool, ...]], scripted: set[str]
+) -> dict[str, tuple[bool, ...]] | None:
+    """A scenario that ends, for one that loops forever: the same outcomes for the first
+    ``PREFIX_LEAVES`` leaf executions, then every leaf returning one value (whichever of
+    false/true the simulator finds to end the run); ``None`` when neither does.
+
+    BehaviorTree.CPP cannot be stopped from a callback (a loop such as ``Retry -1`` re-ticks
+    inside one ``tick_once()``), so the never-ending scenario itself is never run there.
+    """
+    cut = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=PREFIX_LEAVES)
+    counts = Counter(format_path(p) for p in cut.executed)
+    for last in (False, True):
+        patched = {}
+        for p in scripted:
+            values = outcomes.get(p, (True,))
+            head = tuple(values[min(i, len(values) - 1)] for i in range(counts[p]))
+            patched[p] = (*head, last)
+        if not run(tree, patched, max_ticks=2_000, max_leaf_ticks=20_000).truncated:
+            return patched
+    return None
+
+
 def compare(
     harness: Harness, tree: Tree, xml: str, outcomes: dict[str, tuple[bool, ...]], *,
     bounded: bool, result: Outcome,
 ) -> None:
-    """Run one scenario in both and record the verdict.
-
-    A scenario the simulator cannot finish (a loop nothing ends) is compared on its first
-    ``PREFIX_LEAVES`` leaf executions: BehaviorTree.CPP must tick the same leaves first.
-    """
-    sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
-    prefix = sim.truncated
-    if prefix:
-        sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=PREFIX_LEAVES)
-        if sim.limit != "max_leaf_ticks":
-            result.skipped += 1  # spins without ticking leaves
-            return
+    """Run one scenario in both and record the verdict (a never-ending scenario is replaced
+    by :func:`ending`'s)."""
     scripted = {format_path(p) for p, n in tree.walk() if scripted_leaf(n)}
+    sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
+    if sim.truncated:
+        patched = ending(tree, outcomes, scripted)
+        if patched is None:
+            result.skipped += 1
+            return
+        outcomes = patched
+        result.patched += 1
+        sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
     expected = [format_path(p) for p in sim.executed if format_path(p) in scripted]
-    if prefix and not expected:
-        result.skipped += 1
-        return
     status, log = harness.run(
-        xml, outcomes, limit=len(expected) if prefix else len(expected) + 50,
+        xml, outcomes, limit=len(expected) + 50,
         sleep_ms=TIMER_SLEEP_MS if has_timers(tree) else IDLE_SLEEP_MS,
-        max_root_ticks=sim.ticks + 50 if bounded or prefix else None,
+        max_root_ticks=sim.ticks + 50 if bounded else None,
     )
-    if prefix:
-        result.prefixes += 1
-        ok = harness.overflow and log[: len(expected)] == expected
-    else:
-        result.compared += 1
-        ok = status == sim.status.value and log == expected and not harness.overflow
-    if not ok:
+    result.compared += 1
+    if status != sim.status.value or log != expected or harness.overflow:
         result.mismatches.append(
-            f"{tree.id} outcomes={outcomes}{' (prefix)' if prefix else ''}: BT.CPP {status}"
-            f" {log[:40]}{' (overflow)' if harness.overflow else ''} vs run()"
-            f" {sim.status.value} {expected[:40]}"
+            f"{tree.id} outcomes={outcomes}: BT.CPP {status} {log[:40]}"
+            f"{' (overflow)' if harness.overflow else ''} vs run() {sim.status.value}"
+            f" {expected[:40]}"
         )
 
 
@@ -443,6 +457,17 @@ def _fixtures() -> dict[str, Node]:
 FIXTURES = _fixtures()
 
 
+@pytest.fixture
+def watchdog(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Kill the run with a traceback rather than hang, should BehaviorTree.CPP loop where
+    the simulator says the tree ends (a loop re-ticking inside one tick cannot be stopped
+    from Python)."""
+    marker = request.node.get_closest_marker("slow")
+    faulthandler.dump_traceback_later(600 if marker else 60, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
 def test_fixtures_cover_every_builtin_the_simulator_models() -> None:
     used = {catalog.canonical_id(n.id) for root in FIXTURES.values() for _, n in root.walk()}
     wanted = {
@@ -457,7 +482,7 @@ def test_fixtures_cover_every_builtin_the_simulator_models() -> None:
 
 
 @pytest.mark.parametrize("label", sorted(FIXTURES))
-def test_fixture_matches_btcpp(label: str) -> None:
+def test_fixture_matches_btcpp(label: str, watchdog: None) -> None:
     tree = Tree("Main", FIXTURES[label])
     assert exclusion(tree) is None
     xml = write_xml(prepare(tree))
@@ -469,7 +494,7 @@ def test_fixture_matches_btcpp(label: str) -> None:
     for outcomes in [*scenarios(paths, seed), *extra]:
         compare(harness, tree, xml, outcomes, bounded=False, result=result)
     assert not result.mismatches, "\n".join(result.mismatches)
-    assert result.compared + result.prefixes >= 3, f"only {result} compared"
+    assert result.compared >= 3, f"only {result} compared"
 
 
 # --------------------------------------------------------------------------- the corpora
@@ -492,7 +517,7 @@ def _btcpp_reason(exc: Exception) -> str:
 
 @pytest.mark.shared
 @pytest.mark.slow
-def test_corpus_trees_match_btcpp() -> None:
+def test_corpus_trees_match_btcpp(watchdog: None) -> None:
     if not CORPORA.is_dir():
         pytest.skip(f"no corpora at {CORPORA}")
     files = sorted(p for p in CORPORA.rglob("*.xml") if p.is_file())
@@ -538,18 +563,18 @@ def test_corpus_trees_match_btcpp() -> None:
             except RuntimeError as exc:
                 excluded[_btcpp_reason(exc)] += 1
                 continue
-            before = (result.compared, result.prefixes, result.skipped, len(result.mismatches))
+            before = (result.compared, result.patched, result.skipped, len(result.mismatches))
             paths = leaf_paths(tree)
             try:
                 for outcomes in scenarios(paths, int(tree.content_hash[:8], 16)):
                     compare(harness, tree, xml, outcomes, bounded=True, result=result)
             except RuntimeError as exc:  # an error BT.CPP raises while ticking
-                result.compared, result.prefixes, result.skipped = before[:3]
+                result.compared, result.patched, result.skipped = before[:3]
                 del result.mismatches[before[3]:]
                 excluded[_btcpp_reason(exc)] += 1
                 continue
-            if (result.compared, result.prefixes) == before[:2]:
-                excluded["spins without ticking a leaf"] += 1
+            if result.compared == before[0]:
+                excluded["never ends, whatever the leaves return"] += 1
             else:
                 compared_trees += 1
     qualifying = compared_trees + sum(excluded.values())
@@ -557,9 +582,9 @@ def test_corpus_trees_match_btcpp() -> None:
         f"{len(files)} files ({unreadable} unreadable), {trees_total} trees, {duplicates}"
         f" duplicates, {not_qualifying} with non-built-in controls/decorators"
         f" (top: {non_builtin_ids.most_common(6)}), {qualifying} qualifying:"
-        f" {compared_trees} compared in {result.compared} scenarios run to the end and"
-        f" {result.prefixes} never-ending ones compared on their first {PREFIX_LEAVES} leaf"
-        f" ticks ({result.skipped} skipped); excluded {dict(excluded)}"
+        f" {compared_trees} compared in {result.compared} scenarios ({result.patched} of them"
+        f" never-ending ones made to end after {PREFIX_LEAVES} leaf ticks; {result.skipped}"
+        f" that nothing ends skipped); excluded {dict(excluded)}"
     )
     print(report)
     assert not result.mismatches, f"{len(result.mismatches)} mismatches:\n" + "\n".join(

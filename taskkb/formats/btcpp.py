@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+from lxml import etree
+
 from taskkb import catalog
 from taskkb.errors import FormatError
 from taskkb.formats import DEFAULT_LIMITS, Document, FormatLimits
@@ -238,7 +240,7 @@ class _File:
     version: int | None
     main: str | None
     root_line: int | None
-    trees: list[tuple[str, int | None, object]]  # (tree ID, line, <BehaviorTree> element)
+    trees: list[tuple[str, int | None, etree._Element]]  # (ID, line, <BehaviorTree>)
     model: dict[str, Kind]
     includes: list[str]  # resolved paths of included files, in order
     missing: list[str]
@@ -259,12 +261,9 @@ def _err(reason: str, f_source: str, line: int | None, chain: tuple[str, ...]) -
     return FormatError(reason, f_source, line)
 
 
-def _collect(root: object, source: str, base_dir: Path | None, state: _State,
+def _collect(root: etree._Element, source: str, base_dir: Path | None, state: _State,
              stack: tuple[str, ...], chain: tuple[str, ...]) -> _File:
     """Structure of one parsed file; reads its includes (recursively) into ``state``."""
-    from lxml import etree
-
-    assert isinstance(root, etree._Element)
     if not isinstance(root.tag, str) or root.tag != "root":
         tag = root.tag if isinstance(root.tag, str) else "?"
         raise _err(f"the document element is <{tag}>, not <root>: not a BehaviorTree.CPP file",
@@ -301,11 +300,8 @@ def _collect(root: object, source: str, base_dir: Path | None, state: _State,
     return f
 
 
-def _include(el: object, f: _File, base_dir: Path | None, state: _State,
+def _include(el: etree._Element, f: _File, base_dir: Path | None, state: _State,
              stack: tuple[str, ...], chain: tuple[str, ...]) -> None:
-    from lxml import etree
-
-    assert isinstance(el, etree._Element)
     where = f"{f.source}:{el.sourceline}"
     path_attr = el.get("path")
     if not path_attr:
@@ -355,10 +351,7 @@ class _Builder:
     def err(self, reason: str, line: int | None) -> FormatError:
         return _err(reason, self.source, line, self.chain)
 
-    def node(self, el: object) -> Node:
-        from lxml import etree
-
-        assert isinstance(el, etree._Element)
+    def node(self, el: etree._Element) -> Node:
         tag = el.tag
         line = el.sourceline
         if tag.startswith("{"):
@@ -397,10 +390,7 @@ class _Builder:
         children = tuple(self.node(c) for c in kids)
         return Node(kind, node_id, name, attrs, children)
 
-    def tree(self, tree_id: str, line: int | None, el: object) -> Tree:
-        from lxml import etree
-
-        assert isinstance(el, etree._Element)
+    def tree(self, tree_id: str, line: int | None, el: etree._Element) -> Tree:
         kids = [c for c in el if isinstance(c.tag, str)]
         if len(kids) != 1:
             raise self.err(
