@@ -188,19 +188,34 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     return "\n".join(lines)
 
 
+def timed(index, queries: np.ndarray, exclude: Sequence[int] | None,
+          threads: int) -> tuple[list, list]:
+    """:func:`time_queries` with FAISS limited to ``threads`` OpenMP threads."""
+    import faiss
+
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(threads)
+    try:
+        return time_queries(index, queries, exclude)
+    finally:
+        faiss.omp_set_num_threads(before)
+
+
 def bench_size(label: str, ids: np.ndarray, vectors: np.ndarray, queries: np.ndarray,
                exclude: Sequence[int] | None, hnsw: Sequence[tuple[int, int]],
-               efs: Sequence[int], rows: list, mem: list) -> None:
+               efs: Sequence[int], threads: Sequence[int], rows: list, mem: list) -> None:
     n = len(ids)
     rss0 = proc_status("VmRSS")
     flat, t_flat = build("flat", vectors, ids)
     rss1 = proc_status("VmRSS")
-    lat, exact = time_queries(flat, queries, exclude)
-    rows.append([label, f"{n:,}", "flat (exact)", "", f"{t_flat:.1f}", f"{percentile(lat, 50):.2f}",
-                 f"{percentile(lat, 99):.2f}", "1.000"])
     mem.append([label, f"{n:,}", "flat", f"{rss1 - rss0:,.0f}", f"{rss1:,.0f}"])
-    print(f"  {label} {n:,} flat: build {t_flat:.1f} s, p50 {percentile(lat, 50):.2f} ms",
-          file=sys.stderr, flush=True)
+    exact: list = []
+    for th in threads:
+        lat, exact = timed(flat, queries, exclude, th)
+        rows.append([label, f"{n:,}", "flat (exact)", "", th, f"{t_flat:.1f}",
+                     f"{percentile(lat, 50):.2f}", f"{percentile(lat, 99):.2f}", "1.000"])
+        print(f"  {label} {n:,} flat, {th} threads: build {t_flat:.1f} s, p50 "
+              f"{percentile(lat, 50):.2f} ms", file=sys.stderr, flush=True)
     del flat
     gc.collect()
     for m, ef_c in hnsw:
@@ -211,23 +226,28 @@ def bench_size(label: str, ids: np.ndarray, vectors: np.ndarray, queries: np.nda
                     f"{rss1:,.0f}"])
         for ef in efs:
             index.set_ef_search(ef)
-            lat, approx = time_queries(index, queries, exclude)
-            rows.append([label, f"{n:,}", f"hnsw M={m} efC={ef_c}", ef, f"{t_build:.1f}",
-                         f"{percentile(lat, 50):.3f}", f"{percentile(lat, 99):.3f}",
-                         f"{recall(approx, exact):.3f}"])
-            print(f"  {label} {n:,} hnsw M={m} efC={ef_c} ef={ef}: build {t_build:.1f} s, "
-                  f"p50 {percentile(lat, 50):.3f} ms, recall {recall(approx, exact):.3f}",
-                  file=sys.stderr, flush=True)
+            for th in threads:
+                lat, approx = timed(index, queries, exclude, th)
+                rec = recall(approx, exact)
+                rows.append([label, f"{n:,}", f"hnsw M={m} efC={ef_c}", ef, th,
+                             f"{t_build:.1f}", f"{percentile(lat, 50):.3f}",
+                             f"{percentile(lat, 99):.3f}", f"{rec:.3f}"])
+                print(f"  {label} {n:,} hnsw M={m} efC={ef_c} ef={ef}, {th} threads: build "
+                      f"{t_build:.1f} s, p50 {percentile(lat, 50):.3f} ms, recall {rec:.3f}",
+                      file=sys.stderr, flush=True)
         del index
         gc.collect()
 
 
-def bench_kb(db: Path, n_queries: int, ef: int) -> list:
+def bench_kb(db: Path, n_queries: int, ef: int, threads: Sequence[int]) -> list:
     """``KnowledgeBase.search_vector`` and ``similar(id)`` latency, flat and HNSW."""
+    import faiss
+
     from taskkb.kb import KnowledgeBase
 
     rows = []
     exact: list = []
+    default_threads = faiss.omp_get_max_threads()
     for kind in ("flat", "hnsw"):
         kb = KnowledgeBase(db, index_kind=kind)  # type: ignore[arg-type]
         t0 = time.perf_counter()
@@ -240,36 +260,39 @@ def bench_kb(db: Path, n_queries: int, ef: int) -> list:
         rng = np.random.default_rng(1)
         with kb.store.snapshot() as r:
             all_ids = r.task_ids()
-        qids = [int(x) for x in rng.choice(all_ids, size=min(n_queries, n), replace=False)]
-        _, qvecs = kb.store.get_embeddings("word", model.id, sorted(qids))
-        qids = sorted(qids)
-        lat_sv, lat_sim, got = [], [], []
-        for tid, v in zip(qids, qvecs, strict=True):
-            t0 = time.perf_counter()
-            res = kb.search_vector(v, K, exclude=(tid,))
-            lat_sv.append((time.perf_counter() - t0) * 1e3)
-            got.append(res)
-            t0 = time.perf_counter()
-            kb.similar(tid, K)
-            lat_sim.append((time.perf_counter() - t0) * 1e3)
-        if kind == "flat":
-            exact = got
-            rec = "1.000"
-        else:
-            right = total = 0
-            for a, e in zip(got, exact, strict=True):
-                bar = e[-1].angular - 1e-6
-                ids = {r.id for r in e}
-                right += sum(1 for r in a if r.id in ids or r.angular >= bar)
-                total += len(e)
-            rec = f"{right / total:.3f}"
+        qids = sorted(int(x) for x in rng.choice(all_ids, size=min(n_queries, n),
+                                                 replace=False))
+        _, qvecs = kb.store.get_embeddings("word", model.id, qids)
         label = "flat" if kind == "flat" else f"hnsw (M=32, efC=64, efSearch={ef})"
-        rows.append([f"{n:,}", label, f"{t_sync:.1f}", "search_vector",
-                     f"{percentile(lat_sv, 50):.2f}", f"{percentile(lat_sv, 99):.2f}", rec])
-        rows.append([f"{n:,}", label, "", "similar(id)", f"{percentile(lat_sim, 50):.2f}",
-                     f"{percentile(lat_sim, 99):.2f}", ""])
-        print(f"  kb {kind}: sync {t_sync:.1f} s, search_vector p50 "
-              f"{percentile(lat_sv, 50):.2f} ms", file=sys.stderr, flush=True)
+        for th in threads:
+            faiss.omp_set_num_threads(th)
+            lat_sv, lat_sim, got = [], [], []
+            for tid, v in zip(qids, qvecs, strict=True):
+                t0 = time.perf_counter()
+                res = kb.search_vector(v, K, exclude=(tid,))
+                lat_sv.append((time.perf_counter() - t0) * 1e3)
+                got.append(res)
+                t0 = time.perf_counter()
+                kb.similar(tid, K)
+                lat_sim.append((time.perf_counter() - t0) * 1e3)
+            if kind == "flat":
+                exact = got
+                rec = "1.000"
+            else:
+                right = total = 0
+                for a, e in zip(got, exact, strict=True):
+                    bar = e[-1].angular - 1e-6
+                    ids = {r.id for r in e}
+                    right += sum(1 for r in a if r.id in ids or r.angular >= bar)
+                    total += len(e)
+                rec = f"{right / total:.3f}"
+            rows.append([f"{n:,}", label, th, f"{t_sync:.1f}", "search_vector",
+                         f"{percentile(lat_sv, 50):.2f}", f"{percentile(lat_sv, 99):.2f}", rec])
+            rows.append([f"{n:,}", label, th, "", "similar(id)",
+                         f"{percentile(lat_sim, 50):.2f}", f"{percentile(lat_sim, 99):.2f}", ""])
+            print(f"  kb {kind}, {th} threads: sync {t_sync:.1f} s, search_vector p50 "
+                  f"{percentile(lat_sv, 50):.2f} ms", file=sys.stderr, flush=True)
+        faiss.omp_set_num_threads(default_threads)
         kb.close()
     return rows
 
@@ -284,6 +307,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--kb-queries", type=int, default=300)
     ap.add_argument("--kb-ef", type=int, default=64, help="efSearch for the knowledge base")
     ap.add_argument("--kinds", default="word,synthetic")
+    ap.add_argument("--threads", default="1,2", help="FAISS OpenMP threads while querying "
+                    "(a list: each is timed); indexes are built with FAISS's default")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     import faiss
@@ -292,6 +317,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     hnsw = [tuple(int(y) for y in x.split(":")) for x in args.hnsw.split(",") if x]
     efs = [int(x) for x in args.ef.split(",")]
     kinds = args.kinds.split(",")
+    threads = [int(x) for x in args.threads.split(",")]
     print(f"# query benchmark (k={K}, one query at a time)\n")
     print(f"python {platform.python_version()}, numpy {np.__version__}, faiss "
           f"{faiss.__version__}, FAISS threads {faiss.omp_get_max_threads()}, load "
@@ -308,7 +334,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 continue
             rng = np.random.default_rng(args.seed)
             pick = rng.choice(n, size=min(args.queries, n), replace=False)
-            bench_size("word", ids, vecs, vecs[pick], ids[pick].tolist(), hnsw, efs, rows, mem)
+            bench_size("word", ids, vecs, vecs[pick], ids[pick].tolist(), hnsw, efs, threads,
+                       rows, mem)
             del vecs
     if "synthetic" in kinds:
         phrases, probs, origin = phrase_matrix()
@@ -320,19 +347,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             t_gen = time.perf_counter() - t0
             print(f"  synthetic {n:,}: drawn in {t_gen:.1f} s", file=sys.stderr, flush=True)
             ids = np.arange(1, n + 1, dtype=np.int64)
-            bench_size("synthetic", ids, vecs, queries, None, hnsw, efs, rows, mem)
+            bench_size("synthetic", ids, vecs, queries, None, hnsw, efs, threads, rows, mem)
             del vecs, ids
             gc.collect()
-    print(md_table(["vectors", "stored", "index", "efSearch", "build s", "p50 ms", "p99 ms",
-                    "recall@10"], rows))
+    print(md_table(["vectors", "stored", "index", "efSearch", "threads", "build s", "p50 ms",
+                    "p99 ms", "recall@10"], rows))
     print(f"\n## memory (process RSS, MB; {rss_base:,.0f} MB after imports)\n")
     print(md_table(["vectors", "stored", "index", "RSS growth while building", "RSS after"],
                    mem))
     print(f"\npeak RSS (VmHWM) {proc_status('VmHWM'):,.0f} MB")
     if args.db is not None:
         print(f"\n## through KnowledgeBase ({args.db})\n")
-        print(md_table(["stored", "index", "sync s", "call", "p50 ms", "p99 ms", "recall@10"],
-                       bench_kb(args.db, args.kb_queries, args.kb_ef)))
+        print(md_table(["stored", "index", "threads", "sync s", "call", "p50 ms", "p99 ms",
+                        "recall@10"], bench_kb(args.db, args.kb_queries, args.kb_ef, threads)))
     return 0
 
 

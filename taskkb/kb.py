@@ -322,8 +322,8 @@ class KnowledgeBase:
             for p in pending
         ]
         outcomes = tx.add_tasks(records)
-        for source, keep in prune.items():
-            report.removed += len(tx.prune_source(source, keep))
+        if prune:
+            report.removed += len(tx.prune_sources(prune))
         fresh: list[tuple[int, Tree]] = []
         for p, outcome in zip(pending, outcomes, strict=True):
             if outcome.status == "duplicate":
@@ -364,39 +364,28 @@ class KnowledgeBase:
     def _update_dependents(
         self, tx: Transaction, fresh: list[tuple[int, Tree]], methods: Sequence[str]
     ) -> int:
-        """Re-link and re-embed stored tasks that use a tree this batch (re)defined."""
-        from taskkb.store import TaskRecord
+        """Re-link and re-embed stored tasks that use a tree this batch (re)defined.
 
+        Transitively: a task whose content changed this way is itself a new definition for
+        the tasks that use it, up to ``MAX_RESOLVE_ROUNDS`` levels.
+        """
         touched = 0
         done = {task_id for task_id, _ in fresh}
         defined = {tree.id: tree for _, tree in fresh}
         for _ in range(MAX_RESOLVE_ROUNDS):
-            if not defined:
-                break
-            users: set[int] = set()
-            for ref in defined:
-                users.update(tx.tasks_referring_to(ref))
-            users -= done
+            users = set(tx.tasks_referring_to_any(defined)) - done if defined else set()
             if not users:
                 break
-            stored = tx.get_tasks(sorted(users))
             relinked: list[tuple[StoredTask, Tree]] = []
-            for task in stored:
+            for task in tx.get_tasks(sorted(users)):
                 old = task.tree()
-                mine = subtree_ids(old) & set(defined)
-                tree = Tree(old.id, unlink(old.root, mine))
-                relinked.append((task, tree))
+                stale = subtree_ids(old) & set(defined)
+                relinked.append((task, Tree(old.id, unlink(old.root, stale))))
             trees = self._resolve(tx, [t for _, t in relinked], defined)
-            records = [
-                TaskRecord(task.tree_id, task.source, tree.canonical_json(), tree.content_hash,
-                           task.source_xml, task.category, task.tags, task.meta)
-                for (task, _), tree in zip(relinked, trees, strict=True)
-            ]
             changed: list[tuple[int, Tree]] = []
-            for outcome, tree, (task, _) in zip(
-                tx.add_tasks(records), trees, relinked, strict=True
-            ):
+            for (task, _), tree in zip(relinked, trees, strict=True):
                 done.add(task.id)
+                outcome = tx.replace_content(task.id, tree.canonical_json(), tree.content_hash)
                 if outcome.status == "updated":
                     changed.append((outcome.task_id, tree))
             self._embed_and_link(tx, changed, methods)

@@ -862,6 +862,15 @@ class Reader:
             q = q.where(s.resolved.is_(False))
         return list(self._conn.execute(q).scalars())
 
+    def tasks_referring_to_any(self, ref_ids: Collection[str]) -> list[int]:
+        """Ids of the tasks whose trees use any of these sub-tree IDs, ascending."""
+        s = subtree_refs.c
+        found: set[int] = set()
+        for chunk in _chunks(sorted(set(ref_ids))):
+            q = sa.select(s.task_id).where(s.ref_id.in_(chunk))
+            found.update(self._conn.execute(q).scalars())
+        return sorted(found)
+
     def unresolved_refs(self) -> list[str]:
         """Every sub-tree ID that some task uses and nothing resolved yet, sorted."""
         s = subtree_refs.c
@@ -1209,18 +1218,37 @@ class Transaction(Reader):
         are deleted; returns their ids."""
         if source == STDIN_SOURCE:
             raise ValueError("trees from standard input have no file to prune by")
-        o, t = task_sources.c, tasks.c
-        wanted = set(keep)
-        q = sa.select(o.tree_id, o.task_id).where(o.source == source)
-        stale = [(r.tree_id, r.task_id) for r in self._conn.execute(q) if r.tree_id not in wanted]
+        return self.prune_sources({source: keep})
+
+    def prune_sources(self, keep: Mapping[str, Collection[str]]) -> list[int]:
+        """:meth:`prune_source` for many files at once (one query per chunk of files)."""
+        if STDIN_SOURCE in keep:
+            raise ValueError("trees from standard input have no file to prune by")
+        o = task_sources.c
+        wanted = {source: set(ids) for source, ids in keep.items()}
+        stale: list[tuple[str, str, int]] = []
+        for chunk in _chunks(list(wanted)):
+            q = sa.select(o.source, o.tree_id, o.task_id).where(o.source.in_(chunk))
+            stale.extend(
+                (r.source, r.tree_id, r.task_id)
+                for r in self._conn.execute(q)
+                if r.tree_id not in wanted[r.source]
+            )
         if not stale:
             return []
+        return self._forget(stale)
+
+    def _forget(self, stale: Sequence[tuple[str, str, int]]) -> list[int]:
+        """Drop (source, tree ID) holdings; delete the tasks nothing holds any more."""
+        o, t = task_sources.c, tasks.c
         self._conn.execute(
-            sa.delete(task_sources).where(o.source == source, o.tree_id == bindparam("b_t")),
-            [{"b_t": tree_id} for tree_id, _ in stale],
+            sa.delete(task_sources).where(
+                o.source == bindparam("b_s"), o.tree_id == bindparam("b_t")
+            ),
+            [{"b_s": source, "b_t": tree_id} for source, tree_id, _ in stale],
         )
         self.dirty = True
-        ids = sorted({task_id for _, task_id in stale})
+        ids = sorted({task_id for _, _, task_id in stale})
         held: dict[int, set[str]] = {i: set() for i in ids}
         primary: dict[int, tuple[str, bool]] = {}
         for chunk in _chunks(ids):

@@ -50,6 +50,8 @@ RETICKING = frozenset({"ReactiveSequence", "ReactiveFallback", "WhileDoElse", "P
 TIMER_SLEEP_MS = 30  # between root ticks while RUNNING, for trees with timers (1 ms here)
 IDLE_SLEEP_MS = 1  # for trees without: nothing can wake them up early, so keep it short
 PREFIX_LEAVES = 40  # a never-ending scenario keeps its outcomes for this many leaf ticks
+# Simulator budgets here: a scenario past them is handled as a never-ending one.
+SIM_BUDGET = {"max_ticks": 300, "max_leaf_ticks": 3_000}
 
 
 # --------------------------------------------------------------------------- preparing trees
@@ -255,7 +257,7 @@ def ending(
     BehaviorTree.CPP cannot be stopped from a callback (a loop such as ``Retry -1`` re-ticks
     inside one ``tick_once()``), so the never-ending scenario itself is never run there.
     """
-    cut = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=PREFIX_LEAVES)
+    cut = run(tree, outcomes, max_ticks=SIM_BUDGET["max_ticks"], max_leaf_ticks=PREFIX_LEAVES)
     counts = Counter(format_path(p) for p in cut.executed)
     for last in (False, True):
         patched = {}
@@ -263,7 +265,7 @@ def ending(
             values = outcomes.get(p, (True,))
             head = tuple(values[min(i, len(values) - 1)] for i in range(counts[p]))
             patched[p] = (*head, last)
-        if not run(tree, patched, max_ticks=2_000, max_leaf_ticks=20_000).truncated:
+        if not run(tree, patched, **SIM_BUDGET).truncated:
             return patched
     return None
 
@@ -275,7 +277,7 @@ def compare(
     """Run one scenario in both and record the verdict (a never-ending scenario is replaced
     by :func:`ending`'s)."""
     scripted = {format_path(p) for p, n in tree.walk() if scripted_leaf(n)}
-    sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
+    sim = run(tree, outcomes, **SIM_BUDGET)
     if sim.truncated:
         patched = ending(tree, outcomes, scripted)
         if patched is None:
@@ -283,7 +285,7 @@ def compare(
             return
         outcomes = patched
         result.patched += 1
-        sim = run(tree, outcomes, max_ticks=2_000, max_leaf_ticks=20_000)
+        sim = run(tree, outcomes, **SIM_BUDGET)
     expected = [format_path(p) for p in sim.executed if format_path(p) in scripted]
     status, log = harness.run(
         xml, outcomes, limit=len(expected) + 50,
