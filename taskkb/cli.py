@@ -31,8 +31,11 @@ class _Group(click.Group):
 @click.option("--db", envvar="TASKKB_DB", metavar="PATH|URL",
               help="The knowledge base: a SQLite file or any SQLAlchemy URL "
                    "(default: $TASKKB_DB, else the user data dir).")
+@click.option("--index", "index_kind", envvar="TASKKB_INDEX",
+              type=click.Choice(["flat", "hnsw"]), default="flat", show_default=True,
+              help="Exact (flat) or approximate (HNSW, for large bases) nearest neighbours.")
 @click.pass_context
-def cli(ctx: click.Context, db: str | None) -> None:
+def cli(ctx: click.Context, db: str | None, index_kind: str) -> None:
     """taskkb: a vector-search knowledge base of robot tasks written as behavior trees.
 
     \b
@@ -40,13 +43,14 @@ def cli(ctx: click.Context, db: str | None) -> None:
       taskkb ingest corpus/train
       taskkb similar corpus/test/cooking/c11_cut_apple.xml -k 5
     """
-    ctx.obj = {"db": db}
+    ctx.obj = {"db": db, "index_kind": index_kind}
 
 
 def _kb(ctx: click.Context, **kwargs: Any):
     from taskkb.kb import KnowledgeBase
 
-    kb = KnowledgeBase(ctx.obj["db"], **kwargs)
+    root = ctx.find_root().obj
+    kb = KnowledgeBase(root["db"], index_kind=root["index_kind"], **kwargs)
     ctx.call_on_close(kb.close)
     return kb
 
@@ -131,10 +135,14 @@ def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
     kb = _kb(ctx)
     total = sum(1 for _ in expand(paths))
     show = sys.stderr.isatty() and not as_json
-    with click.progressbar(length=total, label="ingesting", file=sys.stderr) if show \
-            else _NullBar() as bar:
-        report = kb.ingest(paths, category=category, tags=tags, methods=methods,
-                           batch_size=batch_size, progress=bar.update)
+    try:
+        with click.progressbar(length=total, label="ingesting", file=sys.stderr) if show \
+                else _NullBar() as bar:
+            report = kb.ingest(paths, category=category, tags=tags, methods=methods,
+                               batch_size=batch_size, progress=bar.update)
+    except KeyboardInterrupt:
+        raise _Interrupted("interrupted: every batch committed so far is kept; run the same "
+                           "command again to finish") from None
     out = report.as_dict()
     if as_json:
         click.echo(json.dumps({k: out[k] for k in
@@ -152,6 +160,12 @@ def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
         click.echo(f"  {r['reason']}")
     click.echo(f"unresolved      {len(report.unresolved)}"
                + (f" ({', '.join(report.unresolved)})" if report.unresolved else ""))
+
+
+class _Interrupted(click.ClickException):
+    """Ctrl-C: one line and the shell's conventional status."""
+
+    exit_code = 130
 
 
 class _NullBar:

@@ -678,7 +678,9 @@ def test_installed_wheel_migrates_a_new_store(tmp_path: Path) -> None:
     )
     python = venv / "bin" / "python"
     subprocess.run(
-        [*pip, "--python", str(python), "install", "--no-deps", "--no-index", str(wheel)],
+        # --ignore-installed: the same version may be installed system-wide already (CI).
+        [*pip, "--python", str(python), "install", "--no-deps", "--no-index",
+         "--ignore-installed", str(wheel)],
         check=True,
         capture_output=True,
     )

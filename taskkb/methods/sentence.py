@@ -33,6 +33,8 @@ class SentenceMethod:
         outcomes: per-leaf outcomes for the run (see :func:`taskkb.ticking.run`).
         separator: what joins the phrases ("pick knife cut cucumber ...").
         include_conditions: also put executed conditions into the sentence (the paper: no).
+        max_leaf_ticks: the run's bound; a tree that loops forever (``KeepRunningUntilFailure``
+            over succeeding actions) stops there and its sentence is marked as cut.
     """
 
     encoder: SentenceEncoder | None = None
@@ -40,6 +42,7 @@ class SentenceMethod:
     outcomes: Mapping[str, bool | Sequence[bool]] | None = None
     separator: str = " "
     include_conditions: bool = False
+    max_leaf_ticks: int = 1000
     name: str = "sentence"
 
     def _enc(self) -> SentenceEncoder:
@@ -65,7 +68,7 @@ class SentenceMethod:
         from taskkb.tree import Kind
 
         root = root_of(tree)
-        execution = run(root, self.outcomes)
+        execution = run(root, self.outcomes, max_leaf_ticks=self.max_leaf_ticks)
         phrases = []
         for path in execution.executed:
             node = root

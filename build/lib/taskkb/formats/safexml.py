@@ -1,0 +1,267 @@
+"""Hardened XML loading: bytes in, an lxml element out, or one clear :class:`FormatError`.
+
+Everything that reaches lxml has passed these checks first:
+
+* size: at most ``limits.max_bytes`` bytes (files are read with a bounded ``read``);
+* encoding: UTF-8 (optionally with a BOM), or a declared US-ASCII / ISO-8859-1; the bytes are
+  decoded strictly with the declared encoding first, so a declaration that lies is caught;
+  UTF-16/32 and NUL bytes are refused (BehaviorTree.CPP's tinyxml2 reads UTF-8 only);
+* no DTD at all: a ``<!DOCTYPE`` in the prolog is refused before parsing, so there is no
+  entity to expand (billion laughs) and no external entity or DTD to fetch (XXE).
+
+lxml then parses with ``resolve_entities=False, no_network=True, load_dtd=False,
+dtd_validation=False, huge_tree=False`` (libxml2's own depth and text-size limits stay on), and
+XInclude is never processed. The tree's depth is checked against ``limits.max_depth``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+
+from lxml import etree
+
+from taskkb.errors import FormatError
+from taskkb.formats import DEFAULT_LIMITS, FormatLimits
+
+# Encodings whose bytes we can check strictly before lxml decodes them the same way.
+_ENCODINGS = {
+    "utf-8": "utf-8",
+    "utf8": "utf-8",
+    "us-ascii": "ascii",
+    "ascii": "ascii",
+    "iso-8859-1": "latin-1",
+    "iso8859-1": "latin-1",
+    "latin-1": "latin-1",
+    "latin1": "latin-1",
+}
+_DECL = re.compile(rb"^(?:\xef\xbb\xbf)?<\?xml\s[^>]*?\?>", re.DOTALL)
+_DECL_ENCODING = re.compile(rb"""\sencoding\s*=\s*(["'])([A-Za-z0-9._:-]*)\1""")
+_BOMS = (
+    (b"\x00\x00\xfe\xff", "UTF-32"),
+    (b"\xff\xfe\x00\x00", "UTF-32"),
+    (b"\xfe\xff", "UTF-16"),
+    (b"\xff\xfe", "UTF-16"),
+)
+
+
+def one_line(text: str, limit: int = 160) -> str:
+    """Collapse white space and shorten, so that an error stays on one line."""
+    flat = " ".join(text.split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
+
+
+def _line_of(data: bytes, offset: int) -> int:
+    return data.count(b"\n", 0, offset) + 1
+
+
+def read_bounded(path: str | os.PathLike[str], limits: FormatLimits = DEFAULT_LIMITS) -> bytes:
+    """The bytes of a regular file of at most ``limits.max_bytes`` bytes, else FormatError."""
+    source = str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FormatError("no such file", source) from None
+    except OSError as exc:
+        raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise FormatError("not a regular file", source)
+    if st.st_size > limits.max_bytes:
+        raise FormatError(
+            f"file is {st.st_size} bytes, more than the limit of {limits.max_bytes}", source
+        )
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(limits.max_bytes + 1)
+    except OSError as exc:
+        raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
+    if len(data) > limits.max_bytes:
+        raise FormatError(f"file is larger than the limit of {limits.max_bytes} bytes", source)
+    return data
+
+
+def check_bytes(data: bytes, source: str, limits: FormatLimits) -> None:
+    """Size, NUL bytes and UTF-16/32 checks shared by the XML and JSON readers."""
+    if len(data) > limits.max_bytes:
+        raise FormatError(
+            f"input is {len(data)} bytes, more than the limit of {limits.max_bytes}", source
+        )
+    for bom, name in _BOMS:
+        if data.startswith(bom):
+            raise FormatError(f"{name} text is not supported: save the file as UTF-8", source, 1)
+    nul = data.find(b"\x00")
+    if nul >= 0:
+        raise FormatError(
+            f"NUL byte at offset {nul}: binary data, or UTF-16/UTF-32 text (only UTF-8 is read)",
+            source,
+            _line_of(data, nul),
+        )
+
+
+def decode_strict(data: bytes, encoding: str, label: str, source: str) -> str:
+    """Decode or raise a FormatError naming the first bad byte and its line."""
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as exc:
+        bad = data[exc.start : exc.start + 1].hex()
+        raise FormatError(
+            f"not valid {label}: byte 0x{bad} at offset {exc.start}",
+            source,
+            _line_of(data, exc.start),
+        ) from None
+
+
+def _declared_encoding(data: bytes, source: str) -> tuple[str, str]:
+    """(Python codec, label) for the bytes, from the XML declaration; UTF-8 by default."""
+    decl = _DECL.match(data[:1024])
+    if not decl:
+        return "utf-8", "UTF-8"
+    enc = _DECL_ENCODING.search(decl.group(0))
+    if not enc:
+        return "utf-8", "UTF-8"
+    label = enc.group(2).decode("ascii", "replace")
+    codec = _ENCODINGS.get(label.lower())
+    if codec is None:
+        raise FormatError(
+            f"declared encoding {label!r} is not supported (UTF-8, US-ASCII or ISO-8859-1)",
+            source,
+            1,
+        )
+    if data.startswith(b"\xef\xbb\xbf") and codec != "utf-8":
+        raise FormatError(f"declared encoding {label!r} but the file starts with a UTF-8 BOM",
+                          source, 1)
+    return codec, label
+
+
+def _skip_prolog(text: str, source: str) -> None:
+    """Refuse a DOCTYPE (any DTD) in the prolog, before lxml sees it."""
+    i = 1 if text.startswith("\ufeff") else 0
+    n = len(text)
+    while i < n:
+        ch = text[i]
+        if ch in " \t\r\n":
+            i += 1
+            continue
+        if text.startswith("<?", i):
+            end = text.find("?>", i + 2)
+            if end < 0:
+                return  # lxml reports the syntax error
+            i = end + 2
+        elif text.startswith("<!--", i):
+            end = text.find("-->", i + 4)
+            if end < 0:
+                return
+            i = end + 3
+        elif text.startswith("<!", i):
+            if text[i + 2 : i + 9].upper() == "DOCTYPE":
+                raise FormatError(
+                    "a DOCTYPE (DTD) is not allowed: entities and external DTDs are refused",
+                    source,
+                    text.count("\n", 0, i) + 1,
+                )
+            return
+        else:
+            return
+
+
+def _parser() -> etree.XMLParser:
+    return etree.XMLParser(
+        resolve_entities=False,
+        no_network=True,
+        load_dtd=False,
+        dtd_validation=False,
+        huge_tree=False,
+        remove_comments=True,
+        remove_pis=True,
+        collect_ids=False,
+    )
+
+
+_LXML_LOCATION = re.compile(r",\s*line \d+, column \d+\s*$")
+
+
+def parse_xml(
+    data: bytes | str, source: str, limits: FormatLimits = DEFAULT_LIMITS
+) -> etree._Element:
+    """Parse XML text safely and return its document element (comments and PIs removed)."""
+    if isinstance(data, str):
+        # A str carries no byte encoding: drop a declared one, then read it as UTF-8.
+        raw = data.encode("utf-8", "surrogatepass")
+        decl = _DECL.match(raw[:1024])
+        if decl:
+            raw = _DECL_ENCODING.sub(b"", decl.group(0)) + raw[decl.end() :]
+    else:
+        raw = bytes(data)
+    check_bytes(raw, source, limits)
+    codec, label = _declared_encoding(raw, source)
+    text = decode_strict(raw, codec, label, source)
+    if not text.strip():
+        raise FormatError("empty file: not XML", source)
+    _skip_prolog(text, source)
+    try:
+        root = etree.fromstring(raw, _parser())
+    except etree.XMLSyntaxError as exc:
+        msg = one_line(_LXML_LOCATION.sub("", exc.msg or "syntax error"))
+        if "Excessive depth" in msg:
+            msg = "XML nested too deeply (libxml2 refuses more than 255 levels)"
+        elif "Start tag expected" in msg or "Document is empty" in msg:
+            msg = f"not XML ({msg})"
+        else:
+            msg = f"malformed XML: {msg}"
+        raise FormatError(msg, source, exc.lineno or None) from None
+    except (ValueError, MemoryError) as exc:  # lxml raises ValueError on a few encodings
+        raise FormatError(f"malformed XML: {exc}", source) from None
+    docinfo = root.getroottree().docinfo
+    if docinfo.internalDTD is not None or docinfo.externalDTD is not None:
+        raise FormatError("a DOCTYPE (DTD) is not allowed", source, 1)
+    _check_depth(root, source, limits)
+    return root
+
+
+def _check_depth(root: etree._Element, source: str, limits: FormatLimits) -> None:
+    """Element nesting and element count within limits (iterative: no recursion)."""
+    count = 0
+    stack: list[tuple[etree._Element, int]] = [(root, 1)]
+    while stack:
+        el, depth = stack.pop()
+        count += 1
+        if depth > limits.max_depth:
+            raise FormatError(
+                f"XML nested deeper than the limit of {limits.max_depth} levels",
+                source,
+                el.sourceline,
+            )
+        if count > limits.max_nodes:
+            raise FormatError(
+                f"more than {limits.max_nodes} elements (the node limit)", source, el.sourceline
+            )
+        stack.extend((child, depth + 1) for child in el)
+
+
+def read_xml_file(path: str | os.PathLike[str], limits: FormatLimits = DEFAULT_LIMITS
+                  ) -> etree._Element:
+    """Read and parse one XML file safely."""
+    return parse_xml(read_bounded(path, limits), str(path), limits)
+
+
+def sniff(data: bytes) -> str | None:
+    """``"xml"``, ``"json"`` or ``None`` from the first significant character."""
+    head = data[:4096].lstrip(b"\xef\xbb\xbf").lstrip()
+    if head.startswith(b"<"):
+        return "xml"
+    if head.startswith((b"{", b"[")):
+        return "json"
+    return None
+
+
+__all__ = [
+    "DEFAULT_LIMITS",
+    "FormatLimits",
+    "check_bytes",
+    "decode_strict",
+    "parse_xml",
+    "read_bounded",
+    "read_xml_file",
+    "sniff",
+]

@@ -1,0 +1,253 @@
+"""FAISS nearest-neighbour search by angular similarity, derived from the store.
+
+One index per (method, model). Vectors are L2-normalised so that inner product is cosine
+(``IndexFlatIP`` exact, or ``IndexHNSWFlat`` with ``METRIC_INNER_PRODUCT`` approximate), and
+wrapped in ``IndexIDMap2`` so that FAISS ids are the database's task ids. Scores are reported
+as the paper's angular similarity, Eq. (4).
+
+The index is derived data. Its file is written atomically (temporary file, fsync, rename)
+and carries a JSON manifest (kind, model, count, highest id, store revision) in its header;
+whoever opens it compares the manifest with the store and catches up or rebuilds. Task
+norms are kept beside the vectors so magnitude similarity (Eq. 5) can re-rank without touching
+the database.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from taskkb.similarity import angular_from_cosine
+
+IndexKind = Literal["flat", "hnsw"]
+MANIFEST_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """What an index file holds, checked against the store on open."""
+
+    kind: str
+    method: str
+    model: str  # "name:dim:checksum"
+    dim: int
+    count: int
+    max_id: int
+    revision: int
+    version: int = MANIFEST_VERSION
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Search results for one query, best first."""
+
+    ids: np.ndarray  # int64
+    cosine: np.ndarray  # float64
+
+    @property
+    def angular(self) -> np.ndarray:
+        """Eq. (4) of each hit."""
+        return angular_from_cosine(self.cosine)
+
+
+def normalized(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise unit vectors (zero rows stay zero) as contiguous float32, and the norms."""
+    x = np.ascontiguousarray(vectors, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None, :]
+    norms = np.linalg.norm(x.astype(np.float64), axis=1)
+    safe = np.where(norms > 0, norms, 1.0).astype(np.float32)
+    return np.ascontiguousarray(x / safe[:, None]), norms
+
+
+class VectorIndex:
+    """A FAISS index over unit vectors with database ids, plus each id's original norm."""
+
+    def __init__(
+        self, dim: int, kind: IndexKind = "flat", hnsw_m: int = 32, ef_search: int = 64
+    ) -> None:
+        import faiss
+
+        self.dim = dim
+        self.kind: IndexKind = kind
+        if kind == "flat":
+            base = faiss.IndexFlatIP(dim)
+        elif kind == "hnsw":
+            base = faiss.IndexHNSWFlat(dim, hnsw_m, faiss.METRIC_INNER_PRODUCT)
+            base.hnsw.efConstruction = max(40, 2 * hnsw_m)
+            base.hnsw.efSearch = ef_search
+        else:
+            raise ValueError(f"unknown index kind {kind!r}: 'flat' or 'hnsw'")
+        self._faiss = faiss.IndexIDMap2(base)
+        self._norms: dict[int, float] = {}
+        self.max_id = 0
+
+    def __len__(self) -> int:
+        return int(self._faiss.ntotal)
+
+    def __contains__(self, task_id: object) -> bool:
+        return isinstance(task_id, int) and task_id in self._norms
+
+    def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
+        """Add vectors under database ids (ids new to the index)."""
+        if len(ids) == 0:
+            return
+        ids = np.ascontiguousarray(ids, dtype=np.int64)
+        unit, norms = normalized(vectors)
+        if unit.shape[1] != self.dim:
+            raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {self.dim}")
+        self._faiss.add_with_ids(unit, ids)
+        self._norms.update(zip(ids.tolist(), norms.tolist(), strict=True))
+        self.max_id = max(self.max_id, int(ids.max()))
+
+    def remove(self, ids: Iterable[int]) -> bool:
+        """Remove ids; False when this kind of index cannot (HNSW: rebuild instead)."""
+        wanted = np.fromiter(ids, dtype=np.int64)
+        if self.kind != "flat":
+            return False
+        if len(wanted):
+            self._faiss.remove_ids(wanted)
+            for i in wanted.tolist():
+                self._norms.pop(i, None)
+        return True
+
+    def norm_of(self, ids: np.ndarray) -> np.ndarray:
+        """The original (pre-normalisation) norms of ids."""
+        return np.array([self._norms.get(int(i), 0.0) for i in ids], dtype=np.float64)
+
+    def search(
+        self,
+        queries: np.ndarray,
+        k: int,
+        exclude: Iterable[int] = (),
+        allow: np.ndarray | None = None,
+    ) -> list[Hits]:
+        """The ``k`` nearest stored vectors of each query, by cosine.
+
+        Args:
+            queries: ``(n, dim)`` or ``(dim,)`` query vectors (normalised here).
+            k: how many hits per query.
+            exclude: ids never returned (the query task itself).
+            allow: when given, only these ids are searched (a category's tasks).
+        """
+        import faiss
+
+        unit, _ = normalized(queries)
+        banned = set(exclude)
+        total = len(self) if allow is None else len(allow)
+        if total == 0 or k <= 0:
+            empty = Hits(np.zeros(0, np.int64), np.zeros(0))
+            return [empty for _ in range(unit.shape[0])]
+        want = min(len(self), k + len(banned))
+        params = None
+        if allow is not None:
+            selector = faiss.IDSelectorBatch(np.ascontiguousarray(allow, dtype=np.int64))
+            params = (
+                faiss.SearchParametersHNSW(sel=selector, efSearch=self._ef_search())
+                if self.kind == "hnsw"
+                else faiss.SearchParameters(sel=selector)
+            )
+        cos, ids = self._faiss.search(unit, want, params=params)
+        out = []
+        for row_cos, row_ids in zip(cos, ids, strict=True):
+            keep = [(i, c) for i, c in zip(row_ids.tolist(), row_cos.tolist(), strict=True)
+                    if i != -1 and i not in banned][:k]
+            out.append(Hits(np.array([i for i, _ in keep], dtype=np.int64),
+                            np.clip(np.array([c for _, c in keep], dtype=np.float64), -1, 1)))
+        return out
+
+    def _ef_search(self) -> int:
+        import faiss
+
+        return int(faiss.downcast_index(self._faiss.index).hnsw.efSearch)
+
+    def set_ef_search(self, ef: int) -> None:
+        """HNSW's search breadth (recall against speed); no effect on a flat index."""
+        if self.kind == "hnsw":
+            import faiss
+
+            faiss.downcast_index(self._faiss.index).hnsw.efSearch = ef
+
+    # -- files ---------------------------------------------------------------------------
+
+    def save(self, path: Path, manifest: Manifest) -> None:
+        """Write manifest, norms and FAISS index as one file, atomically (fsync + rename).
+
+        One file rather than three: whoever reads it gets a manifest that describes exactly
+        the vectors beside it, whatever other processes were writing at the time.
+        """
+        import faiss
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ids = np.fromiter(self._norms.keys(), dtype="<i8", count=len(self._norms))
+        norms = np.fromiter(self._norms.values(), dtype="<f8", count=len(self._norms))
+        head = json.dumps(asdict(manifest)).encode()
+        parts = [
+            _MAGIC,
+            np.array([len(head), len(ids)], dtype="<i8").tobytes(),
+            head,
+            ids.tobytes(),
+            norms.tobytes(),
+            faiss.serialize_index(self._faiss).tobytes(),
+        ]
+        _atomic_write(path, b"".join(parts))
+
+    @classmethod
+    def load(cls, path: Path) -> tuple[VectorIndex, Manifest]:
+        """Read an index written by :meth:`save`; raises ValueError when anything is off."""
+        import faiss
+
+        try:
+            raw = path.read_bytes()
+            if not raw.startswith(_MAGIC):
+                raise ValueError("not a taskkb index file")
+            at = len(_MAGIC)
+            head_len, n = (int(x) for x in np.frombuffer(raw[at : at + 16], dtype="<i8"))
+            at += 16
+            manifest = Manifest(**json.loads(raw[at : at + head_len]))
+            at += head_len
+            ids = np.frombuffer(raw[at : at + 8 * n], dtype="<i8").astype(np.int64)
+            at += 8 * n
+            norms = np.frombuffer(raw[at : at + 8 * n], dtype="<f8").astype(np.float64)
+            at += 8 * n
+            if len(ids) != n or len(norms) != n:
+                raise ValueError("truncated")
+            index = faiss.deserialize_index(np.frombuffer(raw, dtype=np.uint8, offset=at))
+        except (OSError, ValueError, TypeError, KeyError, RuntimeError) as exc:
+            raise ValueError(f"unreadable index {path}: {exc}") from None
+        if manifest.version != MANIFEST_VERSION:
+            raise ValueError(f"index {path}: manifest version {manifest.version}")
+        if index.ntotal != manifest.count or n != manifest.count:
+            raise ValueError(f"index {path}: holds {index.ntotal}, manifest says {manifest.count}")
+        if index.d != manifest.dim:
+            raise ValueError(f"index {path}: dim {index.d}, manifest says {manifest.dim}")
+        self = cls.__new__(cls)
+        self.dim = manifest.dim
+        self.kind = "hnsw" if manifest.kind == "hnsw" else "flat"
+        self._faiss = index
+        self._norms = dict(zip(ids.tolist(), norms.tolist(), strict=True))
+        self.max_id = int(ids.max()) if n else 0
+        return self, manifest
+
+
+_MAGIC = b"TASKKB-INDEX-1\n"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,641 @@
+"""The knowledge base: the one facade over reading, embedding, storing and searching trees.
+
+>>> kb = KnowledgeBase("tasks.sqlite")                       # doctest: +SKIP
+>>> kb.ingest(["corpus/train"]).stored                       # doctest: +SKIP
+30
+>>> [r.tree for r in kb.similar("corpus/test/cooking/c11_cut_apple.xml", k=3)]  # +SKIP
+
+The database is the source of truth. Every FAISS index (one per method and model) is derived
+from it and caught up before each query, so another process's writes are seen by the next
+query. Ingestion writes a batch of files per transaction, all or nothing, so an interrupted
+ingest leaves a consistent knowledge base and running it again finishes the job.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from taskkb.errors import FormatError, TaskKBError
+from taskkb.tree import Kind, Node, Tree
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from taskkb.formats import Document
+    from taskkb.index import VectorIndex
+    from taskkb.methods import EmbeddingMethod
+    from taskkb.store import AddOutcome, Store, StoredTask, Transaction
+
+Measure = Literal["angular", "magnitude"]
+MANIFEST_NAME = "manifest.json"
+DEFAULT_BATCH = 200
+# How many angular neighbours the magnitude measure re-ranks, per answer wanted.
+RERANK_POOL = 20
+MAX_RESOLVE_ROUNDS = 16
+
+
+@dataclass(frozen=True)
+class Result:
+    """One answer of :meth:`KnowledgeBase.similar`.
+
+    ``score`` is the measure asked for: angular similarity (Eq. 4) by default, magnitude
+    similarity (Eq. 5) with ``measure="magnitude"``; both are always given too.
+    """
+
+    rank: int
+    id: int
+    tree: str
+    category: str | None
+    score: float
+    angular: float
+    magnitude: float
+    source: str
+
+    @property
+    def name(self) -> str:
+        """The task's name: its tree ID."""
+        return self.tree
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``rank, id, tree, category, score`` (and the rest)."""
+        return asdict(self)
+
+
+@dataclass
+class IngestReport:
+    """What an ingest did (see ``taskkb ingest --json``)."""
+
+    files: int = 0
+    stored: int = 0
+    duplicates: int = 0
+    updated: int = 0
+    rejected: list[dict[str, str]] = field(default_factory=list)
+    unresolved: list[str] = field(default_factory=list)
+    reembedded: int = 0
+    removed: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return asdict(self)
+
+
+@dataclass
+class _Pending:
+    """A tree read in this batch, on its way to the store."""
+
+    tree: Tree
+    source: str
+    source_xml: str | None
+    category: str | None
+    tags: tuple[str, ...]
+    meta: dict[str, Any]
+
+
+@dataclass
+class _LiveIndex:
+    """An index held in memory with the store revision it reflects."""
+
+    index: VectorIndex
+    revision: int
+    model_id: int
+    path: Path | None
+
+
+def unresolved_ids(tree: Tree) -> set[str]:
+    """IDs of the tree's ``SubTree`` leaves that no definition was linked to."""
+    return {n.id for _, n in tree.walk() if n.kind is Kind.SUBTREE and not n.children}
+
+
+def subtree_ids(tree: Tree) -> set[str]:
+    """IDs of every ``SubTree`` reference in the tree, linked or not."""
+    return {n.id for _, n in tree.walk() if n.kind is Kind.SUBTREE}
+
+
+def unlink(node: Node, ids: set[str]) -> Node:
+    """The node with the ``SubTree`` references to ``ids`` turned back into leaves."""
+    if node.kind is Kind.SUBTREE and node.id in ids:
+        return node.with_children(())
+    if not node.children:
+        return node
+    kids = tuple(unlink(c, ids) for c in node.children)
+    if all(a is b for a, b in zip(kids, node.children, strict=True)):
+        return node
+    return node.with_children(kids)
+
+
+class KnowledgeBase:
+    """Behavior trees, their embeddings and the indexes over them.
+
+    Args:
+        db: a SQLite path or any SQLAlchemy URL (default: ``TASKKB_DB``, else the user data
+            dir; see :func:`taskkb.store.resolve_url`).
+        index_kind: ``"flat"`` (exact, default) or ``"hnsw"`` (approximate, for large bases).
+        index_dir: where index files live (default: beside a SQLite file, else the user
+            cache dir).
+        methods: embedding methods by name, or ready method objects (for custom models).
+    """
+
+    def __init__(
+        self,
+        db: str | Path | None = None,
+        *,
+        index_kind: Literal["flat", "hnsw"] = "flat",
+        index_dir: str | Path | None = None,
+        methods: Mapping[str, EmbeddingMethod] | None = None,
+    ) -> None:
+        from taskkb.store import open_store
+
+        self.store: Store = open_store(db)
+        self.index_kind = index_kind
+        self._index_dir = Path(index_dir) if index_dir else None
+        self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
+        self._indexes: dict[str, _LiveIndex] = {}
+
+    def close(self) -> None:
+        """Release the database connections."""
+        self.store.close()
+
+    def __enter__(self) -> KnowledgeBase:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- methods and models ------------------------------------------------------------
+
+    def method(self, name: str) -> EmbeddingMethod:
+        """The embedding method of this name (loaded once)."""
+        if name not in self._methods:
+            from taskkb.methods import get_method
+
+            self._methods[name] = get_method(name)
+        return self._methods[name]
+
+    # -- reading files -----------------------------------------------------------------
+
+    def _read(self, source: Any) -> tuple[Document, str | None]:
+        """A file (or stdin) read once: its document and its text as given."""
+        from taskkb.formats import DEFAULT_LIMITS, read_text
+        from taskkb.formats.safexml import read_bounded
+        from taskkb.sources import read_stdin
+
+        if source.path is None:
+            data = read_stdin(DEFAULT_LIMITS.max_bytes)
+            doc = read_text(data, source=source.name)
+        else:
+            data = read_bounded(source.path, DEFAULT_LIMITS)
+            suffix = source.path.suffix.lower()
+            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
+            doc = read_text(data, source=source.name, fmt=fmt, base_dir=source.path.parent)
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
+        return doc, text
+
+    # -- writing -----------------------------------------------------------------------
+
+    def add(
+        self,
+        tree: Tree,
+        *,
+        source: str = "-",
+        category: str | None = None,
+        tags: Iterable[str] = (),
+        meta: Mapping[str, Any] | None = None,
+        source_xml: str | None = None,
+        methods: Sequence[str] = ("word",),
+    ) -> AddOutcome:
+        """Store one tree (resolving its sub-trees against the knowledge base) and embed it."""
+        pending = _Pending(tree, source, source_xml, category, tuple(tags), dict(meta or {}))
+        report = IngestReport()
+        with self.store.transaction() as tx:
+            outcomes = self._write_batch(tx, [pending], methods, report, prune={})
+        return outcomes[0]
+
+    def ingest(
+        self,
+        inputs: Iterable[str],
+        *,
+        category: str | None = None,
+        tags: Iterable[str] = (),
+        methods: Sequence[str] = ("word",),
+        batch_size: int = DEFAULT_BATCH,
+        progress: Callable[[int], None] | None = None,
+    ) -> IngestReport:
+        """Read files, directories (recursive), globs or ``-`` and store every tree in them.
+
+        Each batch of ``batch_size`` files is one transaction; a bad file is reported and
+        skipped. A ``manifest.json`` at the top of an ingested directory (as in the bundled
+        corpus) gives each listed file's category and tags (its ``split``); ``category`` and
+        ``tags`` given here win over it.
+        """
+        from taskkb.sources import expand
+
+        if batch_size < 1:
+            raise TaskKBError("batch size must be at least 1")
+        inputs = list(inputs)
+        labels = _manifest_labels(inputs)
+        sources = list(expand(inputs))
+        report = IngestReport()
+        tags = tuple(tags)
+        for start in range(0, len(sources), batch_size):
+            chunk = sources[start : start + batch_size]
+            pending: list[_Pending] = []
+            prune: dict[str, set[str]] = {}
+            for src in chunk:
+                report.files += 1
+                try:
+                    doc, text = self._read(src)
+                except FormatError as exc:
+                    report.rejected.append({"file": src.name, "reason": str(exc)})
+                    continue
+                except OSError as exc:
+                    report.rejected.append({"file": src.name, "reason": exc.strerror or str(exc)})
+                    continue
+                label = labels.get(str(src.path.resolve())) if src.path else None
+                cat = category if category is not None else (label or {}).get("category")
+                file_tags = tags or tuple((label or {}).get("tags", ()))
+                for tree in doc.trees:
+                    meta = {"main": tree.id == doc.main_tree_id, "format": doc.format}
+                    pending.append(_Pending(tree, src.name, text, cat, file_tags, meta))
+                if src.path is not None:
+                    prune[src.name] = {t.id for t in doc.trees}
+            if pending or prune:
+                with self.store.transaction() as tx:
+                    self._write_batch(tx, pending, methods, report, prune)
+            if progress is not None:
+                progress(len(chunk))
+        report.unresolved = self.store.unresolved_refs()
+        for name in methods:
+            self.sync_index(name, save=True)
+        return report
+
+    def _library(self, tx: Transaction, wanted: set[str], batch: Mapping[str, Tree]) -> dict:
+        """Definitions for sub-tree IDs: this batch's trees first, then the stored ones."""
+        library: dict[str, Tree] = {}
+        for ref in wanted:
+            if ref in batch:
+                library[ref] = batch[ref]
+                continue
+            stored = tx.tasks_by_tree_id(ref)
+            if stored:
+                library[ref] = stored[-1].tree()  # the newest definition
+        return library
+
+    def _resolve(self, tx: Transaction, trees: list[Tree], batch: Mapping[str, Tree]) -> list[Tree]:
+        from taskkb.formats import resolve_subtrees
+
+        wanted = set().union(*(unresolved_ids(t) for t in trees)) if trees else set()
+        if not wanted:
+            return trees
+        library = self._library(tx, wanted, batch)
+        if not library:
+            return trees
+        return list(resolve_subtrees(trees, library).trees)
+
+    def _write_batch(
+        self,
+        tx: Transaction,
+        pending: list[_Pending],
+        methods: Sequence[str],
+        report: IngestReport,
+        prune: Mapping[str, set[str]],
+    ) -> list[AddOutcome]:
+        from taskkb.store import TaskRecord
+
+        batch_defs: dict[str, Tree] = {}
+        for p in pending:
+            batch_defs.setdefault(p.tree.id, p.tree)
+        resolved = self._resolve(tx, [p.tree for p in pending], batch_defs)
+        for p, tree in zip(pending, resolved, strict=True):
+            p.tree = tree
+        records = [
+            TaskRecord.from_tree(p.tree, p.source, source_xml=p.source_xml,
+                                 category=p.category, tags=p.tags, meta=p.meta)
+            for p in pending
+        ]
+        outcomes = tx.add_tasks(records)
+        if prune:
+            report.removed += len(tx.prune_sources(prune))
+        fresh: list[tuple[int, Tree]] = []
+        for p, outcome in zip(pending, outcomes, strict=True):
+            if outcome.status == "duplicate":
+                report.duplicates += 1
+                continue
+            if outcome.status == "updated":
+                report.updated += 1
+            else:
+                report.stored += 1
+            fresh.append((outcome.task_id, p.tree))
+        self._embed_and_link(tx, fresh, methods)
+        report.reembedded += self._update_dependents(tx, fresh, methods)
+        return outcomes
+
+    def _embed_and_link(
+        self, tx: Transaction, items: list[tuple[int, Tree]], methods: Sequence[str]
+    ) -> None:
+        """Vectors of every method and the sub-tree references, for freshly written tasks."""
+        if not items:
+            return
+        ids = [task_id for task_id, _ in items]
+        trees = [tree for _, tree in items]
+        for name in methods:
+            method = self.method(name)
+            batch = method.embed(trees)
+            model = tx.get_or_create_model(batch.model)
+            tx.put_vectors(name, model.id, ids, batch.vectors)
+        refs: dict[int, dict[str, bool]] = {}
+        for task_id, tree in items:
+            linked = subtree_ids(tree)
+            if linked:
+                loose = unresolved_ids(tree)
+                refs[task_id] = {ref: ref not in loose for ref in linked}
+            else:
+                refs[task_id] = {}
+        tx.set_refs_many(refs)
+
+    def _update_dependents(
+        self, tx: Transaction, fresh: list[tuple[int, Tree]], methods: Sequence[str]
+    ) -> int:
+        """Re-link and re-embed stored tasks that use a tree this batch (re)defined.
+
+        Transitively: a task whose content changed this way is itself a new definition for
+        the tasks that use it, up to ``MAX_RESOLVE_ROUNDS`` levels.
+        """
+        touched = 0
+        done = {task_id for task_id, _ in fresh}
+        defined = {tree.id: tree for _, tree in fresh}
+        for _ in range(MAX_RESOLVE_ROUNDS):
+            users = set(tx.tasks_referring_to_any(defined)) - done if defined else set()
+            if not users:
+                break
+            relinked: list[tuple[StoredTask, Tree]] = []
+            for task in tx.get_tasks(sorted(users)):
+                old = task.tree()
+                stale = subtree_ids(old) & set(defined)
+                relinked.append((task, Tree(old.id, unlink(old.root, stale))))
+            trees = self._resolve(tx, [t for _, t in relinked], defined)
+            changed: list[tuple[int, Tree]] = []
+            for (task, _), tree in zip(relinked, trees, strict=True):
+                done.add(task.id)
+                outcome = tx.replace_content(task.id, tree.canonical_json(), tree.content_hash)
+                if outcome.status == "updated":
+                    changed.append((outcome.task_id, tree))
+            self._embed_and_link(tx, changed, methods)
+            touched += len(changed)
+            defined = {tree.id: tree for _, tree in changed}
+        return touched
+
+    def remove(self, task_id: int) -> bool:
+        """Delete a task (its vectors go with it); False when there was none."""
+        return self.store.remove_task(task_id)
+
+    # -- reading -----------------------------------------------------------------------
+
+    def get(self, task_id: int) -> StoredTask:
+        """A stored task by id; an unknown id is the user's mistake."""
+        task = self.store.get_task(task_id)
+        if task is None:
+            raise TaskKBError(f"no task with id {task_id} in {self.store!r}")
+        return task
+
+    def count(self) -> int:
+        """Number of stored tasks."""
+        return self.store.count()
+
+    # -- indexes -----------------------------------------------------------------------
+
+    def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
+        if self._index_dir is not None:
+            base = self._index_dir
+        else:
+            from sqlalchemy.engine import make_url
+
+            url = make_url(self.store.url)
+            if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
+                db = Path(url.database)
+                base = db.with_name(db.name + ".index")
+            elif url.get_backend_name() == "sqlite":
+                return None  # in-memory database: in-memory index
+            else:
+                import platformdirs
+
+                digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
+                base = Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in model_name)
+        return base / f"{name}-{safe}-{checksum[:12]}-{self.index_kind}.faiss"
+
+    def sync_index(self, name: str = "word", *, save: bool = False) -> VectorIndex:
+        """The index of a method, caught up with the store (any process's writes)."""
+        from taskkb.index import Manifest, VectorIndex
+
+        method = self.method(name)
+        identity = method.identity
+        live = self._indexes.get(name)
+        revision = self.store.revision()
+        if live is not None and live.revision == revision:
+            return live.index
+        model = self.store.get_or_create_model(identity)
+        path = self._index_path(name, identity.name, identity.checksum)
+        model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
+        if live is None and path is not None and path.exists():
+            try:
+                index, manifest = VectorIndex.load(path)
+                if (manifest.method, manifest.model, manifest.kind) == (
+                    name, model_key, self.index_kind
+                ):
+                    live = _LiveIndex(index, manifest.revision, model.id, path)
+            except ValueError:
+                live = None  # unreadable or truncated: rebuilt below
+        changed = False
+        if live is not None and live.revision != revision:
+            changed = self._catch_up(live, name)
+        if live is None:
+            live = self._rebuild(name, model.id, identity.dim, path)
+            changed = True
+        self._indexes[name] = live
+        if (save or changed) and path is not None:
+            manifest = Manifest(self.index_kind, name, model_key, identity.dim,
+                                len(live.index), live.index.max_id, live.revision)
+            # A read-only location: the index stays in memory; nothing is lost.
+            with contextlib.suppress(OSError):
+                live.index.save(path, manifest)
+        return live.index
+
+    def _rebuild(self, name: str, model_id: int, dim: int, path: Path | None) -> _LiveIndex:
+        from taskkb.index import VectorIndex
+
+        index = VectorIndex(dim, self.index_kind)
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            for ids, vectors in r.iter_embeddings(name, model_id):
+                index.add(ids, vectors)
+        return _LiveIndex(index, revision, model_id, path)
+
+    def _catch_up(self, live: _LiveIndex, name: str) -> bool:
+        """Apply the store's changes since the index's revision; rebuild when that fails."""
+        index = live.index
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            gone = r.removed_since(live.revision)
+            chunks = list(r.iter_embeddings(name, live.model_id, since=live.revision))
+            expected = r.embedding_stats(name, live.model_id).count
+        import numpy as np
+
+        stale = np.concatenate([gone, *(ids for ids, _ in chunks)]) if chunks else gone
+        present = [i for i in set(stale.tolist()) if i in index]
+        if present and not index.remove(present):
+            rebuilt = self._rebuild(name, live.model_id, index.dim, live.path)
+            live.index, live.revision = rebuilt.index, rebuilt.revision
+            return True
+        for ids, vectors in chunks:
+            index.add(ids, vectors)
+        live.revision = revision
+        if len(index) != expected:  # anything unexpected: the store is the truth
+            rebuilt = self._rebuild(name, live.model_id, index.dim, live.path)
+            live.index, live.revision = rebuilt.index, rebuilt.revision
+        return True
+
+    # -- queries -----------------------------------------------------------------------
+
+    def query_vector(
+        self, query: Tree | int | str, method: str = "word"
+    ) -> tuple[np.ndarray, int | None]:
+        """The vector of a query and the stored task it is (to leave out of the answers).
+
+        ``query`` is a tree, a stored task id, or free text (a phrase such as "pick up the
+        cup and pour water": one action node's words for ``word``, a sentence for
+        ``sentence``).
+        """
+        import numpy as np
+
+        m = self.method(method)
+        if isinstance(query, int):
+            model = self.store.get_or_create_model(m.identity)
+            ids, vectors = self.store.get_embeddings(method, model.id, [query])
+            if len(ids) == 0:
+                self.get(query)  # unknown id: the user's mistake
+                raise TaskKBError(f"task {query} has no {method!r} embedding; ingest it with "
+                                  f"--method {method}")
+            return vectors[0], query
+        if isinstance(query, Tree):
+            resolved = self._resolve_for_query(query)
+            vector = m.embed([resolved]).vectors[0]
+            same = self.store.ids_by_content_hash([resolved.content_hash])
+            return vector, same.get(resolved.content_hash)
+        text = str(query).strip()
+        if not text:
+            raise TaskKBError("empty query text")
+        return np.asarray(m.embed_text([text])[0], dtype=np.float32), None
+
+    def _resolve_for_query(self, tree: Tree) -> Tree:
+        from taskkb.formats import resolve_subtrees
+
+        wanted = unresolved_ids(tree)
+        if not wanted:
+            return tree
+        library = {}
+        for ref in wanted:
+            stored = self.store.tasks_by_tree_id(ref)
+            if stored:
+                library[ref] = stored[-1].tree()
+        return resolve_subtrees([tree], library).trees[0] if library else tree
+
+    def similar(
+        self,
+        query: Tree | int | str,
+        k: int = 10,
+        *,
+        method: str = "word",
+        measure: Measure = "angular",
+        category: str | None = None,
+    ) -> list[Result]:
+        """The stored tasks most like ``query`` (a tree, a task id or text), best first.
+
+        ``measure="angular"`` ranks by Eq. (4). ``measure="magnitude"`` takes the
+        ``RERANK_POOL * k`` angular neighbours and re-ranks them by Eq. (5), ties broken by
+        Eq. (4): magnitude alone would match any tree of similar size, so it refines the
+        semantic neighbourhood rather than replacing it. The query task is never an answer.
+        """
+        vector, own = self.query_vector(query, method)
+        return self.search_vector(vector, k, method=method, measure=measure,
+                                  category=category, exclude=() if own is None else (own,))
+
+    def search_vector(
+        self,
+        vector: np.ndarray,
+        k: int = 10,
+        *,
+        method: str = "word",
+        measure: Measure = "angular",
+        category: str | None = None,
+        exclude: Iterable[int] = (),
+    ) -> list[Result]:
+        """The stored tasks nearest a vector (see :meth:`similar`)."""
+        import numpy as np
+
+        from taskkb.similarity import angular_from_cosine
+
+        if k < 1:
+            raise TaskKBError("k must be at least 1")
+        if measure not in ("angular", "magnitude"):
+            raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
+        index = self.sync_index(method)
+        if len(index) == 0:
+            raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' first")
+        allow = None
+        if category is not None:
+            allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+            if len(allow) == 0:
+                raise TaskKBError(f"no task has category {category!r}")
+        pool = k * RERANK_POOL if measure == "magnitude" else k
+        hits = index.search(np.asarray(vector)[None, :], pool, exclude=exclude, allow=allow)[0]
+        qnorm = float(np.linalg.norm(vector))
+        norms = index.norm_of(hits.ids)
+        biggest = np.maximum(norms, qnorm)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            magnitude = np.where(biggest > 0, 1 - np.abs(norms - qnorm) / biggest, 1.0)
+        angular = angular_from_cosine(hits.cosine)
+        order = np.arange(len(hits.ids))
+        if measure == "magnitude":
+            order = np.lexsort((-angular, -magnitude))[:k]
+        tasks = {t.id: t for t in self.store.get_tasks(hits.ids[order].tolist())}
+        results = []
+        for rank, i in enumerate(order, start=1):
+            task = tasks.get(int(hits.ids[i]))
+            if task is None:
+                continue  # removed by another process since the index was caught up
+            score = magnitude[i] if measure == "magnitude" else angular[i]
+            results.append(Result(rank, task.id, task.tree_id, task.category, float(score),
+                                  float(angular[i]), float(magnitude[i]), task.source))
+        return results
+
+
+def _manifest_labels(inputs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Category and tags per file from a ``manifest.json`` at the top of an input directory."""
+    labels: dict[str, dict[str, Any]] = {}
+    for item in inputs:
+        top = Path(item)
+        for base in (top, *top.parents):
+            manifest = base / MANIFEST_NAME
+            if manifest.is_file():
+                break
+        else:
+            continue
+        try:
+            data = json.loads(manifest.read_text(encoding="utf-8"))
+            entries = data["files"] if isinstance(data, dict) else data
+            for entry in entries:
+                path = (base / entry["path"]).resolve()
+                tags = [entry["split"]] if entry.get("split") else []
+                labels[str(path)] = {"category": entry.get("category"), "tags": tags}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise TaskKBError(f"{manifest}: not a taskkb corpus manifest ({exc})") from None
+    return labels

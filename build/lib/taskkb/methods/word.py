@@ -1,0 +1,238 @@
+"""The word-embedding method of the paper, Eq. (1)-(3).
+
+Stage 1, Eq. (1): an action node's vector is the mean of its words' vectors,
+``v_n = (1/|n|) * sum_w Enc(w)``.
+
+Stage 2, Eqs. (2)-(3): bottom-up, a control node's vector aggregates its ordered children,
+``AGG(h_0..h_{m-1}) = (1/m) * sum_i p(i) * h_i`` with ``p(i) = exp(-i / decay)``, decay 5.
+
+Because AGG is linear, a tree's vector is a weighted sum of its leaves' vectors: the weight of
+a leaf is the product, over the nodes on its path, of ``p(i) / m`` (``i`` its position among
+``m`` siblings). :func:`leaf_terms` computes those weights with plain Python arithmetic; the
+batch is then two sparse-matrix products (trees x phrases, phrases x words) and one dense one
+(words x dim), with no numpy call per node.
+
+Node kinds, until the typed method gives each its own treatment:
+
+* every control node (Sequence, Fallback, Parallel, unknown controls) aggregates as the
+  paper's Sequence does;
+* a decorator, and a resolved SubTree reference, pass their single child through (weight 1);
+* actions, conditions and unresolved SubTree references are leaves with their words;
+* a control node or decorator without children contributes nothing (a zero vector) but still
+  counts as a sibling of its parent.
+
+Out-of-vocabulary words are skipped (not counted in ``|n|``) and reported. A leaf none of whose
+words is known gets the zero vector: it still counts as a sibling in ``m``, so the structure
+is kept and nothing is ever NaN; a tree with no known word at all is the zero vector and is
+flagged ``empty``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
+from taskkb.text import DEFAULT_RULE, TextRule
+from taskkb.tree import Kind, Node, Path, parse_path
+
+if TYPE_CHECKING:
+    from taskkb.encoders.identity import ModelIdentity
+    from taskkb.encoders.words import WordVectors
+
+DEFAULT_DECAY = 5.0
+
+
+def decay_weight(position: int, decay: float = DEFAULT_DECAY) -> float:
+    """``p(i) = exp(-i / decay)``, the paper's position decay."""
+    return math.exp(-position / decay)
+
+
+def is_word_leaf(node: Node) -> bool:
+    """Nodes whose vector comes from their own words: actions, conditions, and unresolved
+    SubTree references."""
+    return node.kind.is_leaf_kind or (node.kind is Kind.SUBTREE and not node.children)
+
+
+def child_factor(parent: Node, position: int, decay: float = DEFAULT_DECAY) -> float:
+    """The factor by which child ``position`` of ``parent`` enters the parent's vector."""
+    if parent.kind in (Kind.DECORATOR, Kind.SUBTREE):
+        return 1.0
+    return decay_weight(position, decay) / len(parent.children)
+
+
+def leaf_terms(
+    node: Node, decay: float = DEFAULT_DECAY, rule: TextRule = DEFAULT_RULE
+) -> list[tuple[tuple[str, ...], float]]:
+    """The tree's vector as a weighted sum of leaf phrases: ``[(words, weight), ...]``.
+
+    The vector of ``node`` equals ``sum(weight * v(words))`` where ``v`` is Eq. (1).
+    """
+    terms: list[tuple[tuple[str, ...], float]] = []
+    stack: list[tuple[Node, float]] = [(node, 1.0)]
+    exp = math.exp
+    while stack:
+        current, weight = stack.pop()
+        if is_word_leaf(current):
+            terms.append((rule.words(current), weight))
+            continue
+        kids = current.children
+        if not kids:
+            continue
+        if current.kind in (Kind.DECORATOR, Kind.SUBTREE):
+            stack.append((kids[0], weight))
+            continue
+        share = weight / len(kids)
+        for i, child in enumerate(kids):
+            stack.append((child, share * exp(-i / decay)))
+    return terms
+
+
+def path_weight(tree: TreeLike, path: str | Path, decay: float = DEFAULT_DECAY) -> float:
+    """The factor by which the sub-tree at ``path`` enters the tree's vector.
+
+    ``h_tree = path_weight * h_sub + (terms of the other leaves)``, so ``1 / path_weight`` is
+    the exact ``k`` of the paper's transfer ``h_src - h_src_sub / k + h_tgt_sub / k``.
+    """
+    node = root_of(tree)
+    weight = 1.0
+    for i in parse_path(path):
+        if i >= len(node.children):
+            raise IndexError(f"no child {i} under {node.id!r}")
+        weight *= child_factor(node, i, decay)
+        node = node.children[i]
+    return weight
+
+
+@dataclass
+class WordMethod:
+    """Eq. (1)-(3) over a word-vector model.
+
+    Args:
+        vectors: the word vectors (default: GloVe 6B 50d, loaded on first use).
+        decay: the ``5`` of ``p(i) = exp(-i/5)``.
+        rule: how node words are made.
+    """
+
+    vectors: WordVectors | None = None
+    decay: float = DEFAULT_DECAY
+    rule: TextRule = DEFAULT_RULE
+    name: str = "word"
+
+    def _wv(self) -> WordVectors:
+        if self.vectors is None:
+            from taskkb.encoders import load_word_vectors
+
+            self.vectors = load_word_vectors()
+        return self.vectors
+
+    @property
+    def identity(self) -> ModelIdentity:
+        """The word-vector model's identity."""
+        return self._wv().identity
+
+    @property
+    def dim(self) -> int:
+        """The word vectors' dimension."""
+        return self._wv().dim
+
+    def embed(self, trees: Sequence[TreeLike]) -> EmbeddingBatch:
+        """Embed a batch: one Python pass over the nodes, then sparse products."""
+        import numpy as np
+        from scipy import sparse
+
+        wv = self._wv()
+        phrase_ids: dict[tuple[str, ...], int] = {}
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+        tree_phrases: list[set[int]] = []
+        for t, tree in enumerate(trees):
+            seen: set[int] = set()
+            for words, weight in leaf_terms(root_of(tree), self.decay, self.rule):
+                pid = phrase_ids.setdefault(words, len(phrase_ids))
+                rows.append(t)
+                cols.append(pid)
+                vals.append(weight)
+                seen.add(pid)
+            tree_phrases.append(seen)
+
+        # Phrases -> known words (Eq. 1): each known word gets 1/|known words|.
+        word_ids: dict[int, int] = {}  # model row -> local column
+        p_rows: list[int] = []
+        p_cols: list[int] = []
+        p_vals: list[float] = []
+        phrase_oov: list[tuple[str, ...]] = []
+        phrase_known: list[bool] = []
+        for pid, words in enumerate(phrase_ids):
+            idx = wv.indices(words)
+            known = [i for i in idx if i is not None]
+            phrase_oov.append(tuple(w for w, i in zip(words, idx, strict=True) if i is None))
+            phrase_known.append(bool(known))
+            for i in known:
+                p_rows.append(pid)
+                p_cols.append(word_ids.setdefault(i, len(word_ids)))
+                p_vals.append(1.0 / len(known))
+
+        n, n_phrases, n_words = len(trees), len(phrase_ids), len(word_ids)
+        used = np.fromiter(word_ids, dtype=np.int64, count=n_words)
+        word_matrix = np.asarray(wv.vectors[np.sort(used)] if n_words else
+                                 np.zeros((0, wv.dim)), dtype=np.float64)
+        # Columns were numbered in first-seen order; the rows were fetched sorted (faster on a
+        # memory map), so renumber the columns to match.
+        order = np.argsort(used, kind="stable")
+        rank = np.empty(n_words, dtype=np.int64)
+        rank[order] = np.arange(n_words)
+        phrase_matrix = sparse.csr_matrix(
+            (p_vals, (p_rows, rank[np.asarray(p_cols, dtype=np.int64)] if p_cols else [])),
+            shape=(n_phrases, n_words),
+        )
+        tree_matrix = sparse.csr_matrix((vals, (rows, cols)), shape=(n, n_phrases))
+        vectors = np.asarray(tree_matrix @ (phrase_matrix @ word_matrix), dtype=np.float32)
+        if vectors.shape != (n, wv.dim):
+            vectors = np.zeros((n, wv.dim), dtype=np.float32)
+
+        oov: list[tuple[str, ...]] = []
+        empty: list[bool] = []
+        for seen in tree_phrases:
+            missing = {w for pid in seen for w in phrase_oov[pid]}
+            oov.append(tuple(sorted(missing)))
+            empty.append(not any(phrase_known[pid] for pid in seen))
+        return EmbeddingBatch(self.name, wv.identity, vectors, oov, empty, [() for _ in trees])
+
+    def embed_one(self, tree: TreeLike) -> EmbeddingBatch:
+        """Embed a single tree (a batch of one)."""
+        return self.embed([tree])
+
+    def embed_text(self, texts: Sequence[str]):
+        """Free text as one action node would be: Eq. (1) over its words, ``(n, dim)``."""
+        import numpy as np
+
+        from taskkb.text import split_identifier
+
+        return np.vstack([self.phrase_vector(split_identifier(t)) for t in texts]).astype(
+            np.float32
+        )
+
+    def phrase_vector(self, words: Sequence[str]):
+        """Eq. (1) for one phrase: the mean of its known words' vectors (zeros if none)."""
+        import numpy as np
+
+        wv = self._wv()
+        known = [i for i in wv.indices(list(words)) if i is not None]
+        if not known:
+            return np.zeros(wv.dim, dtype=np.float64)
+        return np.asarray(wv.vectors[known], dtype=np.float64).mean(axis=0)
+
+
+__all__ = [
+    "DEFAULT_DECAY",
+    "WordMethod",
+    "child_factor",
+    "decay_weight",
+    "is_word_leaf",
+    "leaf_terms",
+    "path_weight",
+]

@@ -1,0 +1,61 @@
+"""The paper's two similarity measures, for pairs and for whole matrices at once.
+
+* Angular similarity, Eq. (4): ``Sim(u, v) = 1 - 2 * arccos(u.v / (|u| |v|)) / pi``. As printed,
+  it is 1 for parallel vectors, 0 for orthogonal ones and -1 for opposite ones (the paper
+  says "ranges from 0 to 1", which holds for the non-negative cosines it observed).
+* Magnitude similarity, Eq. (5): ``Sim(u, v) = 1 - | |u| - |v| | / max(|u|, |v|)``, in [0, 1].
+
+Zero vectors (a tree none of whose words the model knows) never produce NaN: their cosine
+with anything is taken as 0 (angular similarity 0), and two zero vectors have magnitude
+similarity 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+def cosine_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
+    """Cosine of every row of ``a`` with every row of ``b`` (default ``a``), zero rows -> 0."""
+    x = np.atleast_2d(np.asarray(a, dtype=np.float64))
+    y = x if b is None else np.atleast_2d(np.asarray(b, dtype=np.float64))
+    nx = np.linalg.norm(x, axis=1)
+    ny = np.linalg.norm(y, axis=1)
+    denom = np.outer(nx, ny)
+    dots = x @ y.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.where(denom > 0, dots / np.where(denom > 0, denom, 1.0), 0.0)
+    return np.clip(cos, -1.0, 1.0)
+
+
+def angular_from_cosine(cos: ArrayLike) -> NDArray[np.float64]:
+    """Eq. (4) applied to cosine values."""
+    c = np.clip(np.asarray(cos, dtype=np.float64), -1.0, 1.0)
+    return 1.0 - 2.0 * np.arccos(c) / np.pi
+
+
+def angular_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
+    """Eq. (4) for every pair of rows."""
+    return angular_from_cosine(cosine_matrix(a, b))
+
+
+def angular_similarity(u: ArrayLike, v: ArrayLike) -> float:
+    """Eq. (4) for one pair of vectors."""
+    return float(angular_matrix(u, v)[0, 0])
+
+
+def magnitude_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
+    """Eq. (5) for every pair of rows."""
+    x = np.atleast_2d(np.asarray(a, dtype=np.float64))
+    nx = np.linalg.norm(x, axis=1)
+    ny = nx if b is None else np.linalg.norm(np.atleast_2d(np.asarray(b, np.float64)), axis=1)
+    biggest = np.maximum.outer(nx, ny)
+    diff = np.abs(np.subtract.outer(nx, ny))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(biggest > 0, 1.0 - diff / np.where(biggest > 0, biggest, 1.0), 1.0)
+
+
+def magnitude_similarity(u: ArrayLike, v: ArrayLike) -> float:
+    """Eq. (5) for one pair of vectors."""
+    return float(magnitude_matrix(u, v)[0, 0])

@@ -1,0 +1,74 @@
+"""Where ingested trees come from: files, directories (recursive), globs and standard input."""
+
+from __future__ import annotations
+
+import glob
+import os
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from taskkb.errors import TaskKBError
+
+TREE_SUFFIXES = (".xml", ".json")
+STDIN = "-"
+
+
+@dataclass(frozen=True)
+class Source:
+    """One input: a file path, or standard input (``path is None``, ``name == "-"``)."""
+
+    name: str
+    path: Path | None
+
+
+def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> Iterator[Source]:
+    """Every tree file the inputs name, in a stable order, each once.
+
+    A directory is walked recursively for files with one of ``suffixes``; a pattern with
+    ``*``, ``?`` or ``[`` is a glob (``**`` recursive); ``-`` is standard input; a plain file is
+    taken whatever its suffix. A name that matches nothing is the user's mistake.
+    """
+    seen: set[Path] = set()
+    for item in inputs:
+        if item == STDIN:
+            yield Source(STDIN, None)
+            continue
+        if any(c in item for c in "*?["):
+            matches = sorted(glob.glob(item, recursive=True))
+            if not matches:
+                raise TaskKBError(f"{item}: no file matches this pattern")
+            candidates = [Path(m) for m in matches]
+        else:
+            candidates = [Path(item)]
+        for path in candidates:
+            if path.is_dir():
+                files = _walk(path, suffixes)
+            elif path.exists():
+                files = [path]
+            else:
+                raise TaskKBError(f"{path}: no such file or directory")
+            for f in files:
+                key = f.resolve()
+                if key not in seen:
+                    seen.add(key)
+                    yield Source(str(f), f)
+
+
+def _walk(root: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    found: list[Path] = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            if name.lower().endswith(suffixes):
+                found.append(Path(dirpath) / name)
+    return found
+
+
+def read_stdin(limit: int) -> bytes:
+    """Standard input as bytes, refusing more than ``limit`` bytes."""
+    data = sys.stdin.buffer.read(limit + 1)
+    if len(data) > limit:
+        raise TaskKBError(f"-: standard input is larger than the {limit}-byte limit")
+    return data

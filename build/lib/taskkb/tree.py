@@ -1,0 +1,268 @@
+"""The behavior-tree model: immutable nodes, trees, paths, canonical JSON and content hashes.
+
+A :class:`Node` is a value: two nodes with the same kind, ID, name, ports and children are
+equal and hash alike. Everything downstream (text, encoders, methods, store) reads trees only
+through this module, whatever format they came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+CANONICAL_FORMAT = "taskkb-tree/1"
+
+
+class Kind(StrEnum):
+    """What a node does, as BehaviorTree.CPP classifies it.
+
+    ``CONTROL`` is a control node whose semantics taskkb does not know (a custom tag with
+    children, or a built-in such as ``Switch3`` or ``IfThenElse`` that is neither a sequence,
+    a fallback nor a parallel node).
+    """
+
+    ACTION = "Action"
+    CONDITION = "Condition"
+    SEQUENCE = "Sequence"
+    FALLBACK = "Fallback"
+    PARALLEL = "Parallel"
+    CONTROL = "Control"
+    DECORATOR = "Decorator"
+    SUBTREE = "SubTree"
+
+    @property
+    def is_leaf_kind(self) -> bool:
+        """Actions and conditions: the execution nodes."""
+        return self in (Kind.ACTION, Kind.CONDITION)
+
+    @property
+    def is_composite(self) -> bool:
+        """Control-flow nodes with any number of ordered children."""
+        return self in (Kind.SEQUENCE, Kind.FALLBACK, Kind.PARALLEL, Kind.CONTROL)
+
+
+class TreeError(ValueError):
+    """A tree operation was asked something the tree cannot give (bad path, bad node)."""
+
+
+Path = tuple[int, ...]
+
+
+def parse_path(path: str | Path) -> Path:
+    """``"1/0"`` -> ``(1, 0)``; ``""`` or ``"/"`` is the top node; tuples pass through."""
+    if isinstance(path, tuple):
+        return path
+    text = path.strip().strip("/")
+    if not text:
+        return ()
+    try:
+        parts = tuple(int(p) for p in text.split("/"))
+    except ValueError:
+        raise TreeError(f"bad path {path!r}: expected child indices such as '1/0'") from None
+    if any(p < 0 for p in parts):
+        raise TreeError(f"bad path {path!r}: child indices are not negative")
+    return parts
+
+
+def format_path(path: Path) -> str:
+    """``(1, 0)`` -> ``"1/0"``; the top node is ``""``."""
+    return "/".join(str(i) for i in path)
+
+
+@dataclass(frozen=True, slots=True)
+class Node:
+    """One behavior-tree node.
+
+    Attributes:
+        kind: what the node does.
+        id: the node's ID or tag as written (``MoveBase``, ``RetryUntilSuccesful``); for a
+            ``SUBTREE`` node, the ID of the tree it refers to.
+        name: the ``name`` attribute, or ``None`` when absent.
+        ports: the other attributes, as ``(key, value)`` pairs sorted by key.
+        children: the ordered children. A resolved ``SUBTREE`` node has the referenced tree's
+            top node as its only child; an unresolved one has none.
+    """
+
+    kind: Kind
+    id: str
+    name: str | None = None
+    ports: tuple[tuple[str, str], ...] = ()
+    children: tuple[Node, ...] = ()
+    _hash: int = field(default=0, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, Kind):
+            object.__setattr__(self, "kind", Kind(self.kind))
+        if isinstance(self.ports, Mapping):
+            object.__setattr__(self, "ports", tuple(sorted(self.ports.items())))
+        elif list(self.ports) != sorted(self.ports):
+            object.__setattr__(self, "ports", tuple(sorted(self.ports)))
+        if not isinstance(self.children, tuple):
+            object.__setattr__(self, "children", tuple(self.children))
+        if self.kind.is_leaf_kind and self.children:
+            raise TreeError(f"{self.kind.value} node {self.id!r} cannot have children")
+        if self.kind is Kind.DECORATOR and len(self.children) > 1:
+            raise TreeError(f"decorator {self.id!r} has {len(self.children)} children, not one")
+        if self.kind is Kind.SUBTREE and len(self.children) > 1:
+            raise TreeError(f"sub-tree reference {self.id!r} has more than one child")
+        object.__setattr__(
+            self, "_hash", hash((self.kind, self.id, self.name, self.ports, self.children))
+        )
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    @property
+    def is_leaf(self) -> bool:
+        """True for a node without children (an execution node or an unresolved reference)."""
+        return not self.children
+
+    def port(self, key: str, default: str | None = None) -> str | None:
+        """The value of one port attribute."""
+        for k, v in self.ports:
+            if k == key:
+                return v
+        return default
+
+    @property
+    def port_map(self) -> dict[str, str]:
+        """The ports as a fresh dict."""
+        return dict(self.ports)
+
+    def with_children(self, children: tuple[Node, ...] | list[Node]) -> Node:
+        """The same node over other children."""
+        return Node(self.kind, self.id, self.name, self.ports, tuple(children))
+
+    def walk(self, path: Path = ()) -> Iterator[tuple[Path, Node]]:
+        """Every node below and including this one, pre-order, with its path from here."""
+        stack: list[tuple[Path, Node]] = [(path, self)]
+        while stack:
+            p, node = stack.pop()
+            yield p, node
+            for i in range(len(node.children) - 1, -1, -1):
+                stack.append(((*p, i), node.children[i]))
+
+    def leaves(self) -> Iterator[Node]:
+        """The leaves, left to right."""
+        for _, node in self.walk():
+            if node.is_leaf:
+                yield node
+
+    def size(self) -> int:
+        """Number of nodes, this one included."""
+        return sum(1 for _ in self.walk())
+
+    def depth(self) -> int:
+        """Number of levels; a lone leaf has depth 1."""
+        best = 0
+        for p, _ in self.walk():
+            best = max(best, len(p) + 1)
+        return best
+
+    def to_dict(self) -> dict[str, Any]:
+        """The canonical JSON-ready form (empty fields left out)."""
+        out: dict[str, Any] = {"kind": self.kind.value, "id": self.id}
+        if self.name is not None:
+            out["name"] = self.name
+        if self.ports:
+            out["ports"] = dict(self.ports)
+        if self.children:
+            out["children"] = [c.to_dict() for c in self.children]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Node:
+        """Inverse of :meth:`to_dict`; raises :class:`TreeError` on a malformed mapping."""
+        try:
+            kind = Kind(data["kind"])
+            node_id = data["id"]
+        except (KeyError, ValueError, TypeError) as exc:
+            raise TreeError(f"bad node {dict(data)!r}: {exc}") from None
+        if not isinstance(node_id, str):
+            raise TreeError(f"bad node id {node_id!r}")
+        name = data.get("name")
+        ports = data.get("ports") or {}
+        if not isinstance(ports, Mapping) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in ports.items()
+        ):
+            raise TreeError(f"ports of {node_id!r} must map strings to strings")
+        children = data.get("children") or []
+        if not isinstance(children, list):
+            raise TreeError(f"children of {node_id!r} must be a list")
+        # Iterative build would be needed only for absurd depths; readers bound depth.
+        return cls(kind, node_id, name, ports, tuple(cls.from_dict(c) for c in children))
+
+
+@dataclass(frozen=True, slots=True)
+class Tree:
+    """A behavior tree: one ``<BehaviorTree>`` of a file, by its ID and its top node."""
+
+    id: str
+    root: Node
+
+    def to_dict(self) -> dict[str, Any]:
+        """The canonical form: ``{"format", "id", "root"}``."""
+        return {"format": CANONICAL_FORMAT, "id": self.id, "root": self.root.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Tree:
+        """Inverse of :meth:`to_dict`."""
+        if not isinstance(data, Mapping) or "root" not in data or "id" not in data:
+            raise TreeError("a tree is an object with 'id' and 'root'")
+        fmt = data.get("format", CANONICAL_FORMAT)
+        if fmt != CANONICAL_FORMAT:
+            raise TreeError(f"unknown tree format {fmt!r} (expected {CANONICAL_FORMAT!r})")
+        if not isinstance(data["id"], str):
+            raise TreeError("tree id must be a string")
+        return cls(data["id"], Node.from_dict(data["root"]))
+
+    def canonical_json(self) -> str:
+        """Deterministic JSON: sorted keys, no insignificant white space, UTF-8 text."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+    @property
+    def content_hash(self) -> str:
+        """SHA-256 (hex) of :meth:`canonical_json`: equal trees, equal hashes, in any process."""
+        return hashlib.sha256(self.canonical_json().encode("utf-8")).hexdigest()
+
+    def node_at(self, path: str | Path) -> Node:
+        """The node at a path of child indices from the top node (``"1/0"``)."""
+        parts = parse_path(path)
+        node = self.root
+        for depth, i in enumerate(parts):
+            if i >= len(node.children):
+                raise TreeError(
+                    f"path {format_path(parts)!r}: node {format_path(parts[:depth]) or '(top)'}"
+                    f" ({node.id}) has {len(node.children)} children, no child {i}"
+                )
+            node = node.children[i]
+        return node
+
+    def replace(self, path: str | Path, new: Node) -> Tree:
+        """A new tree with the sub-tree at ``path`` replaced by ``new``."""
+        parts = parse_path(path)
+        self.node_at(parts)  # validates the path
+
+        def rebuild(node: Node, rest: Path) -> Node:
+            if not rest:
+                return new
+            i = rest[0]
+            kids = list(node.children)
+            kids[i] = rebuild(kids[i], rest[1:])
+            return node.with_children(kids)
+
+        return Tree(self.id, rebuild(self.root, parts))
+
+    def find_subtree(self, subtree_id: str) -> list[Path]:
+        """Paths of the ``SubTree`` nodes that refer to ``subtree_id``, pre-order."""
+        return [
+            p for p, n in self.root.walk() if n.kind is Kind.SUBTREE and n.id == subtree_id
+        ]
+
+    def walk(self) -> Iterator[tuple[Path, Node]]:
+        """Every node with its path, pre-order."""
+        return self.root.walk()
