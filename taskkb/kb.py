@@ -36,7 +36,7 @@ Measure = Literal["angular", "magnitude"]
 MANIFEST_NAME = "manifest.json"
 DEFAULT_BATCH = 200
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
-RERANK_POOL = 20
+RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
 
 
