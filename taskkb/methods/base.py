@@ -49,6 +49,7 @@ class EmbeddingMethod(Protocol):
     """A way of turning behavior trees into vectors."""
 
     name: str
+    linear: bool  # True when a tree's vector is a weighted sum of its leaves' vectors
 
     @property
     def identity(self) -> ModelIdentity:

@@ -83,6 +83,8 @@ class SentenceMethod:
         notes = ("tick budget reached; sentence cut",) if execution.truncated else ()
         return self.separator.join(phrases), notes
 
+    linear = False  # no vector arithmetic holds: transfer embeds the replaced tree instead
+
     def embed_text(self, texts: Sequence[str]):
         """Free text encoded as a sentence, ``(n, dim)``."""
         return self._enc().encode(list(texts))

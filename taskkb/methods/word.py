@@ -202,6 +202,12 @@ class WordMethod:
             empty.append(not any(phrase_known[pid] for pid in seen))
         return EmbeddingBatch(self.name, wv.identity, vectors, oov, empty, [() for _ in trees])
 
+    linear = True  # a tree is a weighted sum of its leaves: transfer arithmetic is exact
+
+    def path_weight(self, tree: TreeLike, path: str | Path) -> float:
+        """The factor of the sub-tree at ``path`` in the tree's vector (see :func:`path_weight`)."""
+        return path_weight(tree, path, self.decay)
+
     def embed_one(self, tree: TreeLike) -> EmbeddingBatch:
         """Embed a single tree (a batch of one)."""
         return self.embed([tree])
