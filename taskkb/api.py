@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from taskkb.errors import TaskKBError
-from taskkb.tree import Tree
+from taskkb.tree import Node, Tree
 
 if TYPE_CHECKING:
     from taskkb.methods import EmbeddingBatch
@@ -35,6 +35,36 @@ def pick_tree(path: str | Path, tree_id: str | None = None) -> Tree:
             return tree
     known = ", ".join(t.id for t in trees)
     raise TaskKBError(f"{path}: no tree with ID {wanted!r} (the file has: {known})")
+
+
+def task_ref(text: str) -> int | None:
+    """The stored-task id of ``id:N``, else None (the text names a file)."""
+    if not text.startswith("id:"):
+        return None
+    try:
+        value = int(text[3:])
+    except ValueError:
+        raise TaskKBError(f"{text!r}: a stored task is written id:N, N a number") from None
+    if value < 1:
+        raise TaskKBError(f"{text!r}: task ids start at 1")
+    return value
+
+
+def outline(node: Node, indent: str = "  ") -> list[str]:
+    """A tree as indented lines: kind, ID and name, one node a line."""
+    lines: list[str] = []
+    stack: list[tuple[Node, int]] = [(node, 0)]
+    while stack:
+        current, depth = stack.pop()
+        label = current.id if current.kind.value == current.id else (
+            f"{current.kind.value} {current.id}")
+        if current.name and current.name != current.id:
+            label += f' "{current.name}"'
+        if current.kind.value == "SubTree" and not current.children:
+            label += " (unresolved)"
+        lines.append(indent * depth + label)
+        stack.extend((c, depth + 1) for c in reversed(current.children))
+    return lines
 
 
 def embed_trees(

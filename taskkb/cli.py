@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import click
@@ -231,6 +232,297 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
             row.append(f"{r.magnitude:.4f}")
         rows.append(row)
     _table(rows, header)
+
+
+def _query_tree(ctx: click.Context, ref: str, tree_id: str | None = None):
+    """A tree file or ``id:N``: ``(Tree or task id, label)``."""
+    from taskkb.api import pick_tree, task_ref
+
+    task_id = task_ref(ref)
+    if task_id is not None:
+        return task_id, f"id:{task_id}"
+    tree = pick_tree(ref, tree_id)
+    return tree, tree.id
+
+
+@cli.command()
+@click.pass_context
+def init(ctx: click.Context) -> None:
+    """Create the knowledge base (or bring its schema up to date) and say where it is.
+
+    \b
+    Example:
+      taskkb --db kb.sqlite init
+    """
+    from taskkb.store import display_url
+
+    kb = _kb(ctx)
+    click.echo(f"knowledge base {display_url(kb.store.url)}: {kb.count()} tasks")
+
+
+@cli.command()
+@click.argument("task_id", type=int)
+@click.option("--xml", "as_xml", is_flag=True, help="Print the tree as BehaviorTree.CPP XML.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
+@click.pass_context
+def show(ctx: click.Context, task_id: int, as_xml: bool, as_json: bool) -> None:
+    """Show one stored task: its labels and its tree.
+
+    \b
+    Example:
+      taskkb show 12 --xml > task12.xml
+    """
+    from taskkb.api import outline
+
+    task = _kb(ctx).get(task_id)
+    tree = task.tree()
+    if as_xml:
+        from taskkb.formats import write_xml
+
+        click.echo(write_xml(tree), nl=False)
+        return
+    if as_json:
+        click.echo(json.dumps({"id": task.id, "tree": task.tree_id, "source": task.source,
+                               "category": task.category, "tags": list(task.tags),
+                               "meta": task.meta, "content_hash": task.content_hash,
+                               "nodes": tree.root.size(), "root": tree.root.to_dict()}))
+        return
+    click.echo(f"id        {task.id}")
+    click.echo(f"tree      {task.tree_id}")
+    click.echo(f"source    {task.source}")
+    click.echo(f"category  {task.category or '-'}")
+    click.echo(f"tags      {', '.join(task.tags) or '-'}")
+    click.echo(f"nodes     {tree.root.size()}")
+    click.echo(f"hash      {task.content_hash[:16]}")
+    for line in outline(tree.root):
+        click.echo("  " + line)
+
+
+@cli.command("list")
+@click.option("--category", help="Only tasks of this category.")
+@click.option("--limit", type=click.IntRange(min=1), help="At most this many tasks.")
+@click.option("--json", "as_json", is_flag=True, help="A JSON list on stdout.")
+@click.pass_context
+def list_tasks(ctx: click.Context, category: str | None, limit: int | None,
+               as_json: bool) -> None:
+    """List the stored tasks.
+
+    \b
+    Example:
+      taskkb list --category cooking --limit 20
+    """
+    tasks = _kb(ctx).store.find_tasks(category=category, limit=limit)
+    if as_json:
+        click.echo(json.dumps([{"id": t.id, "tree": t.tree_id, "category": t.category,
+                                "tags": list(t.tags), "source": t.source} for t in tasks]))
+        return
+    if not tasks:
+        click.echo("no tasks")
+        return
+    _table([[str(t.id), t.tree_id, t.category or "-", ",".join(t.tags) or "-", t.source]
+            for t in tasks], ["id", "tree", "category", "tags", "source"])
+
+
+@cli.command()
+@click.argument("task_ids", type=int, nargs=-1, required=True)
+@click.pass_context
+def remove(ctx: click.Context, task_ids: tuple[int, ...]) -> None:
+    """Delete stored tasks and their vectors.
+
+    \b
+    Example:
+      taskkb remove 12 13
+    """
+    kb = _kb(ctx)
+    for task_id in task_ids:
+        kb.get(task_id)  # an unknown id is an error before anything is deleted
+    for task_id in task_ids:
+        kb.remove(task_id)
+    click.echo(f"removed {len(task_ids)} task{'s' if len(task_ids) != 1 else ''}")
+
+
+@cli.command()
+@click.argument("source")
+@click.option("--tree", "tree_id", metavar="ID", help="Which <BehaviorTree> of SOURCE.")
+@click.option("--replace", "where", required=True, metavar="WHERE",
+              help="The sub-tree to replace: a path of child indices such as 1/0, or the ID "
+                   "of a <SubTree> the source uses.")
+@click.option("--with", "new", required=True, metavar="NEW",
+              help="The new sub-tree: a tree file or a stored task (id:N).")
+@click.option("-k", "k", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--factor", type=click.FloatRange(min=0, min_open=True),
+              help="Use this plain k (the paper's 6) instead of the derived one.")
+@click.option("--apply", "apply_to", type=click.Path(dir_okay=False),
+              help="Write the replaced tree as BehaviorTree.CPP XML to this file.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
+@click.pass_context
+def transfer(ctx: click.Context, source: str, tree_id: str | None, where: str, new: str,
+             k: int, method: str, factor: float | None, apply_to: str | None,
+             as_json: bool) -> None:
+    """Analogy-based transfer: SOURCE with a sub-tree replaced, found in the knowledge base.
+
+    Computes h = h_src - h_src_sub/k + h_tgt_sub/k (the paper, Sec. IV-D) and lists the stored
+    tasks nearest h. k is derived from where the sub-tree sits, so that h is exactly the
+    embedding of the replaced tree; --factor gives the paper's plain factor instead.
+
+    \b
+    Example:
+      taskkb transfer serve_salmon.xml --replace 1/0 --with id:42 -k 5
+      taskkb transfer id:7 --replace PickObject --with grasp_cup.xml --apply new.xml
+    """
+    from taskkb.transfer import transfer as run_transfer
+
+    src, _ = _query_tree(ctx, source, tree_id)
+    tgt, _ = _query_tree(ctx, new)
+    kb = _kb(ctx)
+    result = run_transfer(kb, src, where, tgt, method=method, k=k, factor=factor)
+    if apply_to:
+        from taskkb.formats import write_xml
+
+        Path(apply_to).write_text(write_xml(result.replaced), encoding="utf-8")
+    if as_json:
+        click.echo(json.dumps(result.as_dict()))
+        return
+    if result.note:
+        click.echo(f"note: {result.note}")
+    if result.factor is not None:
+        derived = f" (derived {result.derived_factor:.4f})" if factor is not None else \
+            " (derived)"
+        click.echo(f"k                   {result.factor:.4f}{derived}")
+    click.echo(f"Sim(h, source)      {result.sim_to_source:.4f}")
+    click.echo(f"Sim(h, replaced)    {result.sim_to_replaced:.4f}   "
+               f"cosine {result.cosine_to_replaced:.6f}")
+    if apply_to:
+        click.echo(f"replaced tree       written to {apply_to}")
+    _table([[str(r.rank), str(r.id), r.tree, r.category or "-", f"{r.score:.4f}"]
+            for r in result.answers], ["rank", "id", "tree", "category", "angular"])
+
+
+@cli.command()
+@click.argument("trees", nargs=-1, required=True)
+@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--plot", "plot_to", type=click.Path(dir_okay=False),
+              help="Draw both matrices as a heat map (PNG).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
+@click.pass_context
+def compare(ctx: click.Context, trees: tuple[str, ...], method: str, plot_to: str | None,
+            as_json: bool) -> None:
+    """The similarity matrix of trees (files or id:N) under both measures, Eq. (4) and (5).
+
+    \b
+    Example:
+      taskkb compare a.xml b.xml id:3 --plot sim.png
+    """
+    import numpy as np
+
+    from taskkb.similarity import angular_matrix, magnitude_matrix
+
+    if len(trees) < 2:
+        raise click.UsageError("compare needs at least two trees")
+    refs = [_query_tree(ctx, t) for t in trees]
+    vectors = []
+    if any(isinstance(r, int) for r, _ in refs):
+        kb = _kb(ctx)
+        vectors = [kb.query_vector(r, method)[0] for r, _ in refs]
+    else:
+        from taskkb.api import embed_trees
+
+        vectors = list(embed_trees([r for r, _ in refs], method).vectors)
+    x = np.vstack(vectors)
+    labels = [label for _, label in refs]
+    ang, mag = angular_matrix(x), magnitude_matrix(x)
+    if plot_to:
+        from taskkb.plots import heatmap
+
+        heatmap({"angular, Eq. (4)": ang, "magnitude, Eq. (5)": mag}, labels, Path(plot_to),
+                title=f"{method} method")
+    if as_json:
+        click.echo(json.dumps({"trees": labels, "method": method, "angular": ang.tolist(),
+                               "magnitude": mag.tolist()}))
+        return
+    for title, matrix in (("angular similarity, Eq. (4)", ang),
+                          ("magnitude similarity, Eq. (5)", mag)):
+        click.echo(title)
+        _table([[labels[i], *(f"{v:.4f}" for v in row)] for i, row in enumerate(matrix)],
+               ["", *labels])
+        click.echo("")
+    if plot_to:
+        click.echo(f"heat map written to {plot_to}")
+
+
+@cli.group()
+def plot() -> None:
+    """Pictures of the knowledge base."""
+
+
+@plot.command("pca")
+@click.argument("out", type=click.Path(dir_okay=False))
+@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--category", "categories", multiple=True, help="Only these categories.")
+@click.pass_context
+def plot_pca(ctx: click.Context, out: str, method: str, categories: tuple[str, ...]) -> None:
+    """Draw the stored tasks in two dimensions (PCA), coloured by category.
+
+    \b
+    Example:
+      taskkb plot pca tasks.png --method sentence
+    """
+    from taskkb.plots import pca_scatter
+
+    kb = _kb(ctx)
+    ids, vectors = kb.vectors(method)
+    tasks = {t.id: t for t in kb.store.get_tasks(ids.tolist())}
+    keep = [i for i, task_id in enumerate(ids.tolist())
+            if not categories or tasks[task_id].category in categories]
+    if len(keep) < 2:
+        raise click.ClickException("fewer than two tasks to draw")
+    chosen = [tasks[int(ids[i])] for i in keep]
+    pca_scatter(vectors[keep], [t.category for t in chosen], Path(out),
+                labels=[t.tree_id for t in chosen], title=f"{len(keep)} tasks, {method} method")
+    click.echo(f"{len(keep)} tasks drawn to {out}")
+
+
+@cli.group()
+def index() -> None:
+    """The FAISS indexes derived from the database."""
+
+
+@index.command("rebuild")
+@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.pass_context
+def index_rebuild(ctx: click.Context, method: str) -> None:
+    """Build a method's index again from the database.
+
+    \b
+    Example:
+      taskkb --index hnsw index rebuild --method word
+    """
+    built = _kb(ctx).rebuild_index(method)
+    click.echo(f"{method} index rebuilt: {len(built)} vectors")
+
+
+@index.command("check")
+@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
+@click.pass_context
+def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
+    """Compare a method's index file with the database (exit 1 when they disagree).
+
+    The next query catches the index up by itself; this only reports.
+
+    \b
+    Example:
+      taskkb index check --method word
+    """
+    report = _kb(ctx).check_index(method)
+    if as_json:
+        click.echo(json.dumps(report))
+    else:
+        for key, value in report.items():
+            click.echo(f"{key:<17} {value}")
+    if report["status"] != "ok":
+        ctx.exit(1)
 
 
 @cli.group()

@@ -469,6 +469,59 @@ class KnowledgeBase:
                 live.index.save(path, manifest)
         return live.index
 
+    def vectors(self, name: str = "word") -> tuple[np.ndarray, np.ndarray]:
+        """Every stored vector of a method: ``(task ids, (n, dim) float32)``."""
+        import numpy as np
+
+        model = self.store.get_or_create_model(self.method(name).identity)
+        ids, chunks = [], []
+        for chunk_ids, chunk in self.store.iter_embeddings(name, model.id):
+            ids.append(chunk_ids)
+            chunks.append(chunk)
+        if not ids:
+            raise TaskKBError(f"the knowledge base has no {name!r} vectors yet")
+        return np.concatenate(ids), np.vstack(chunks)
+
+    def rebuild_index(self, name: str = "word") -> VectorIndex:
+        """Throw the index of a method away and build it again from the database."""
+        self._indexes.pop(name, None)
+        identity = self.method(name).identity
+        path = self._index_path(name, identity.name, identity.checksum)
+        if path is not None:
+            path.unlink(missing_ok=True)
+        return self.sync_index(name, save=True)
+
+    def check_index(self, name: str = "word") -> dict[str, Any]:
+        """Compare a method's index file with the database, changing nothing."""
+        from taskkb.index import VectorIndex
+
+        identity = self.method(name).identity
+        path = self._index_path(name, identity.name, identity.checksum)
+        with self.store.snapshot() as r:
+            model = r.find_model(identity)
+            stored = r.embedding_stats(name, model.id).count if model else 0
+        out: dict[str, Any] = {"method": name, "model": identity.name, "path": str(path),
+                               "vectors_in_db": stored, "revision_db": self.store.revision(),
+                               "vectors_in_index": None, "revision_index": None}
+        if path is None or not path.exists():
+            out["status"] = "missing"
+            return out
+        try:
+            index, manifest = VectorIndex.load(path)
+        except ValueError as exc:
+            out["status"] = f"unreadable ({exc})"
+            return out
+        out["vectors_in_index"] = len(index)
+        out["revision_index"] = manifest.revision
+        model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
+        if manifest.model != model_key or manifest.kind != self.index_kind:
+            out["status"] = "other model or kind"
+        elif manifest.revision != out["revision_db"] or len(index) != stored:
+            out["status"] = "behind the database"
+        else:
+            out["status"] = "ok"
+        return out
+
     def _rebuild(self, name: str, model_id: int, dim: int, path: Path | None) -> _LiveIndex:
         from taskkb.index import VectorIndex
 
@@ -589,7 +642,11 @@ class KnowledgeBase:
             raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
         index = self.sync_index(method)
         if len(index) == 0:
-            raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' first")
+            if self.count() == 0:
+                raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' "
+                                  "first")
+            raise TaskKBError(f"no stored task has a {method!r} vector yet: run 'taskkb "
+                              f"ingest --method {method} ...' on its files")
         allow = None
         if category is not None:
             allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
