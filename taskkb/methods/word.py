@@ -111,32 +111,40 @@ class WordMethod:
     """Eq. (1)-(3) over a word-vector model.
 
     Args:
-        vectors: the word vectors (default: GloVe 6B 50d, loaded on first use).
+        vectors: the word vectors (default: the model ``model`` names, loaded on first use).
         decay: the ``5`` of ``p(i) = exp(-i/5)``.
         rule: how node words are made.
+        model: a word-vector spec (see :func:`taskkb.encoders.load_word_vectors`); ``None`` is
+            GloVe 6B 50d.
     """
 
     vectors: WordVectors | None = None
     decay: float = DEFAULT_DECAY
     rule: TextRule = DEFAULT_RULE
+    model: str | None = None
     name: str = "word"
 
     def _wv(self) -> WordVectors:
         if self.vectors is None:
             from taskkb.encoders import load_word_vectors
 
-            self.vectors = load_word_vectors()
+            self.vectors = load_word_vectors(self.model)
         return self.vectors
 
     @property
     def identity(self) -> ModelIdentity:
-        """The word-vector model's identity."""
-        return self._wv().identity
+        """The word-vector model's identity (without loading the default model's vocabulary:
+        a query by stored id needs no word vectors)."""
+        if self.vectors is not None:
+            return self.vectors.identity
+        from taskkb.encoders.words import word_model_identity
+
+        return word_model_identity(self.model)
 
     @property
     def dim(self) -> int:
         """The word vectors' dimension."""
-        return self._wv().dim
+        return self.identity.dim
 
     def embed(self, trees: Sequence[TreeLike]) -> EmbeddingBatch:
         """Embed a batch: one Python pass over the nodes, then sparse products."""
