@@ -525,6 +525,31 @@ def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
         ctx.exit(1)
 
 
+@cli.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="reproduction",
+              show_default=True, help="Where the figures and the results table go.")
+@click.option("--docs", "docs_path", type=click.Path(dir_okay=False),
+              help="Also write the comparison with the paper to this Markdown file "
+                   "(the project's own is docs/results.md).")
+@click.option("--quick", is_flag=True, help="A reduced run (fewer training iterations).")
+@click.option("--seed", type=int, default=0, show_default=True)
+def reproduce(out_dir: str, docs_path: str | None, quick: bool, seed: int) -> None:
+    """Run every experiment of the paper's Section IV on the bundled corpus.
+
+    Writes the figures (PNG), results.json and a results table; seeded and deterministic.
+
+    \b
+    Example:
+      taskkb reproduce --out reproduction --docs docs/results.md
+    """
+    from taskkb.experiments.paper import run_reproduction
+
+    run_reproduction(Path(out_dir), quick=quick, seed=seed,
+                     docs_path=Path(docs_path) if docs_path else None)
+    click.echo(f"results and figures written to {out_dir}"
+               + (f"; comparison with the paper in {docs_path}" if docs_path else ""))
+
+
 @cli.group()
 def db() -> None:
     """Database housekeeping."""
