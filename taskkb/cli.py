@@ -12,7 +12,7 @@ import click
 from taskkb import __version__
 from taskkb.errors import TaskKBError
 
-METHOD_CHOICE = click.Choice(["word", "sentence"])
+METHOD_CHOICE = click.Choice(["word", "sentence", "typed"])
 
 
 class _Group(click.Group):
@@ -112,7 +112,8 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
 @click.argument("paths", nargs=-1, required=True)
 @click.option("--category", help="Category of every task read (else from a manifest.json).")
 @click.option("--tag", "tags", multiple=True, help="A tag for every task read (repeatable).")
-@click.option("--method", type=click.Choice(["word", "sentence", "all"]), default="word",
+@click.option("--method", type=click.Choice(["word", "sentence", "typed", "all"]),
+              default="word",
               show_default=True, help="Which embeddings to compute and index.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=200, show_default=True,
               help="Files per transaction (each batch is all or nothing).")
@@ -132,7 +133,7 @@ def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
     """
     from taskkb.sources import expand
 
-    methods = ("word", "sentence") if method == "all" else (method,)
+    methods = ("word", "sentence", "typed") if method == "all" else (method,)
     kb = _kb(ctx)
     total = sum(1 for _ in expand(paths))
     show = sys.stderr.isatty() and not as_json

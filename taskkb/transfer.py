@@ -130,12 +130,27 @@ def transfer(
     vectors = m.embed([src_tree, Tree("old", old_sub), Tree("new", new_sub), replaced]).vectors
     h_src, h_old, h_new, h_rep = (v.astype(np.float64) for v in vectors)
     note = None
-    derived = None
+    derived: float | None = None
     if getattr(m, "linear", False):
-        derived = 1.0 / m.path_weight(src_tree, path)  # type: ignore[attr-defined]
-        used = derived if factor is None else float(factor)
-        estimate = h_src - h_old / used + h_new / used
-        exact = factor is None
+        scalar = not hasattr(m, "path_is_scalar") or m.path_is_scalar(src_tree, path)
+        weight = m.path_weight(src_tree, path)  # type: ignore[attr-defined]
+        derived = 1.0 / weight if scalar else None
+        if factor is not None:
+            used: float | None = float(factor)
+            estimate = h_src - h_old / used + h_new / used
+            exact = False
+        elif scalar:
+            used = derived
+            estimate = h_src - h_old * weight + h_new * weight
+            exact = True
+        else:
+            # A typed path through roles (Fallback, decorators...): the factor is a matrix.
+            used = None
+            estimate = (h_src - m.to_context(src_tree, path, h_old)  # type: ignore[attr-defined]
+                        + m.to_context(src_tree, path, h_new))  # type: ignore[attr-defined]
+            exact = True
+            note = (f"the sub-tree enters the {method} vector through a matrix (its ancestors "
+                    "have roles), not a scalar k: the exact matrix was used")
     else:
         used = None
         estimate = h_rep

@@ -1,7 +1,8 @@
 """Embedding methods: trees -> vectors, in batches.
 
 ``word`` is the paper's Eq. (1)-(3) (word vectors aggregated over the tree); ``sentence`` is its
-Alg. 2 (the executed actions as one sentence through a sentence encoder).
+Alg. 2 (the executed actions as one sentence through a sentence encoder); ``typed`` is the word
+method with node semantics (Fallback, Parallel, decorators, conditions) bound in by roles.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from typing import Any
 from taskkb.errors import TaskKBError
 from taskkb.methods.base import EmbeddingBatch, EmbeddingMethod
 
-METHOD_NAMES = ("word", "sentence")
+METHOD_NAMES = ("word", "sentence", "typed")
 
 
 def get_method(name: str, model: str | None = None, **params: Any) -> EmbeddingMethod:
@@ -26,6 +27,15 @@ def get_method(name: str, model: str | None = None, **params: Any) -> EmbeddingM
 
             vectors = load_word_vectors(model)
         return WordMethod(vectors=vectors, **params)
+    if name == "typed":
+        from taskkb.methods.typed import TypedMethod
+
+        vectors = None
+        if model is not None:
+            from taskkb.encoders import load_word_vectors
+
+            vectors = load_word_vectors(model)
+        return TypedMethod(vectors=vectors, **params)
     if name == "sentence":
         from taskkb.methods.sentence import SentenceMethod
 
