@@ -297,3 +297,22 @@ def test_json_summary_shape_via_cli(tmp_path: Path):
     assert set(data) == {"files", "stored", "duplicates", "updated", "rejected", "unresolved"}
     assert data["stored"] == 3 and data["rejected"][0]["file"].endswith("bad.xml")
     assert set(data["rejected"][0]) == {"file", "reason"}
+
+
+def test_hnsw_index_agrees_with_exact_and_survives_updates(tmp_path: Path):
+    write_library(tmp_path / "lib", 150, seed=8)
+    db = tmp_path / "kb.sqlite"
+    with KnowledgeBase(db, index_kind="flat") as flat:
+        flat.ingest([str(tmp_path / "lib")])
+        exact = [r.id for r in flat.similar(5, k=10)]
+    with KnowledgeBase(db, index_kind="hnsw") as hnsw:
+        approx = [r.id for r in hnsw.similar(5, k=10)]
+        recall = len(set(exact) & set(approx)) / 10
+        assert recall >= 0.9
+        # An update removes a vector: HNSW cannot remove ids, so the index is rebuilt.
+        (tmp_path / "lib" / "t8_0000.xml").write_text(tree_xml("T8_0", ["WeldSeam", "SealBox"]))
+        assert hnsw.ingest([str(tmp_path / "lib")]).updated == 1
+        target = word_vector(hnsw.store.find_tasks(tree_id="T8_0")[0].tree())
+        top = hnsw.search_vector(target, k=1)[0]
+        assert top.tree == "T8_0" and top.score == pytest.approx(1.0, abs=1e-5)
+        assert len(hnsw.sync_index("word")) == 150
