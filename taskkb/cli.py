@@ -530,25 +530,43 @@ def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="reproduction",
               show_default=True, help="Where the figures and the results table go.")
 @click.option("--docs", "docs_path", type=click.Path(dir_okay=False),
-              help="Also write the comparison with the paper to this Markdown file "
-                   "(the project's own is docs/results.md).")
+              help="Where the comparison with the paper goes (default: docs/results.md when "
+                   "run in a checkout, which has docs/).")
+@click.option("--corpus", "corpus_dir", type=click.Path(file_okay=False, exists=True),
+              help="The paper-style corpus (default: the bundled corpus/).")
+@click.option("--corpora", "corpora_dir", type=click.Path(file_okay=False, exists=True),
+              help="Real BehaviorTree.CPP corpora (e.g. ../shared/corpora): also measure "
+                   "same-repository retrieval and Nav2/manipulation separation on them.")
 @click.option("--quick", is_flag=True, help="A reduced run (fewer training iterations).")
 @click.option("--seed", type=int, default=0, show_default=True)
-def reproduce(out_dir: str, docs_path: str | None, quick: bool, seed: int) -> None:
+def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
+              corpora_dir: str | None, quick: bool, seed: int) -> None:
     """Run every experiment of the paper's Section IV on the bundled corpus.
 
-    Writes the figures (PNG), results.json and a results table; seeded and deterministic.
+    Writes the figures (PNG), results.json and a results table, and the comparison with the
+    paper's numbers; seeded and deterministic.
 
     \b
     Example:
-      taskkb reproduce --out reproduction --docs docs/results.md
+      taskkb reproduce --out reproduction
+      taskkb reproduce --corpora ../shared/corpora
     """
     from taskkb.experiments.paper import run_reproduction
 
-    run_reproduction(Path(out_dir), quick=quick, seed=seed,
-                     docs_path=Path(docs_path) if docs_path else None)
+    docs = Path(docs_path) if docs_path else (
+        Path("docs/results.md") if Path("docs").is_dir() else None)
+    run_reproduction(Path(out_dir), quick=quick, seed=seed, docs_path=docs,
+                     corpus_dir=Path(corpus_dir) if corpus_dir else None)
+    if corpora_dir:
+        from taskkb.experiments.realcorpus import evaluate_real_corpora, write_section
+
+        results = evaluate_real_corpora(Path(corpora_dir))
+        (Path(out_dir) / "realcorpus.json").write_text(json.dumps(results, indent=1,
+                                                                  default=str))
+        if docs is not None:
+            write_section(results, docs)
     click.echo(f"results and figures written to {out_dir}"
-               + (f"; comparison with the paper in {docs_path}" if docs_path else ""))
+               + (f"; comparison with the paper in {docs}" if docs else ""))
 
 
 @cli.group()
