@@ -374,10 +374,31 @@ def _on_sqlite_connect(dbapi_conn: Any, _record: Any) -> None:
     try:
         cur.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
         cur.execute("PRAGMA foreign_keys = ON")
-        cur.execute("PRAGMA journal_mode = WAL")
+        _set_wal(cur)
         cur.execute("PRAGMA synchronous = NORMAL")  # safe with WAL: consistent after a crash
     finally:
         cur.close()
+
+
+def _set_wal(cur: Any) -> None:
+    """Switch to the WAL journal, retrying while another process holds the file.
+
+    Changing the journal mode needs the file to itself, and SQLite may answer "database is
+    locked" at once instead of waiting the busy timeout when a second process opens a brand
+    new file at the same moment; once the file is in WAL mode this is a cheap no-op.
+    """
+    import sqlite3
+    import time
+
+    deadline = time.monotonic() + SQLITE_BUSY_TIMEOUT_MS / 1000
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
 
 
 def _on_sqlite_begin(conn: Connection) -> None:
