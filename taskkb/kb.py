@@ -16,18 +16,17 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from taskkb.errors import FormatError, TaskKBError
+from taskkb.errors import TaskKBError
 from taskkb.tree import Kind, Node, Tree
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from taskkb.formats import Document
     from taskkb.index import VectorIndex
     from taskkb.methods import EmbeddingMethod
     from taskkb.store import AddOutcome, Store, StoredTask, Transaction
@@ -38,6 +37,9 @@ DEFAULT_BATCH = 200
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
 RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
+# Reading and parsing files is the costliest step of an ingest; from this many files on it is
+# spread over worker processes (fork, so nothing is re-imported).
+PARALLEL_MIN_FILES = 256
 
 
 @dataclass(frozen=True)
@@ -107,6 +109,69 @@ class _LiveIndex:
     path: Path | None
 
 
+@dataclass(frozen=True)
+class _Read:
+    """One input file as a worker read it: its trees, or why it was rejected."""
+
+    name: str
+    has_path: bool
+    trees: tuple[Tree, ...] = ()
+    main_tree_id: str | None = None
+    format: str = ""
+    text: str | None = None
+    error: str | None = None
+
+
+def _read_source(source: Any) -> _Read:
+    """Read and parse one input (in this process or a worker); never raises for bad input."""
+    from taskkb.formats import DEFAULT_LIMITS, read_text
+    from taskkb.formats.safexml import read_bounded
+    from taskkb.sources import read_stdin
+
+    try:
+        if source.path is None:
+            data = read_stdin(DEFAULT_LIMITS.max_bytes)
+            doc = read_text(data, source=source.name)
+        else:
+            data = read_bounded(source.path, DEFAULT_LIMITS)
+            suffix = source.path.suffix.lower()
+            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
+            doc = read_text(data, source=source.name, fmt=fmt, base_dir=source.path.parent)
+    except TaskKBError as exc:
+        return _Read(source.name, source.path is not None, error=str(exc))
+    except OSError as exc:
+        return _Read(source.name, source.path is not None, error=exc.strerror or str(exc))
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
+    return _Read(source.name, source.path is not None, doc.trees, doc.main_tree_id,
+                 doc.format, text)
+
+
+def _read_all(sources: list[Any], workers: int) -> Iterator[_Read]:
+    """Every source read, in order: by a pool of forked workers when that pays."""
+    import os
+
+    parallel = (workers > 1 and len(sources) >= PARALLEL_MIN_FILES
+                and all(s.path is not None for s in sources)
+                and "fork" in _start_methods())
+    if not parallel:
+        yield from map(_read_source, sources)
+        return
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(min(workers, os.cpu_count() or 1)) as pool:
+        yield from pool.imap(_read_source, sources, chunksize=64)
+
+
+def _start_methods() -> list[str]:
+    import multiprocessing
+
+    return multiprocessing.get_all_start_methods()
+
+
 def unresolved_ids(tree: Tree) -> set[str]:
     """IDs of the tree's ``SubTree`` leaves that no definition was linked to."""
     return {n.id for _, n in tree.walk() if n.kind is Kind.SUBTREE and not n.children}
@@ -139,6 +204,8 @@ class KnowledgeBase:
         index_dir: where index files live (default: beside a SQLite file, else the user
             cache dir).
         methods: embedding methods by name, or ready method objects (for custom models).
+        workers: processes that read and parse files during a large ingest (default: one
+            per core; 1 reads in this process).
     """
 
     def __init__(
@@ -148,7 +215,10 @@ class KnowledgeBase:
         index_kind: Literal["flat", "hnsw"] = "flat",
         index_dir: str | Path | None = None,
         methods: Mapping[str, EmbeddingMethod] | None = None,
+        workers: int | None = None,
     ) -> None:
+        import os
+
         from taskkb.store import open_store
 
         self.store: Store = open_store(db)
@@ -156,6 +226,7 @@ class KnowledgeBase:
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
         self._indexes: dict[str, _LiveIndex] = {}
+        self.workers = workers if workers is not None else (os.cpu_count() or 1)
 
     def close(self) -> None:
         """Release the database connections."""
@@ -178,26 +249,6 @@ class KnowledgeBase:
         return self._methods[name]
 
     # -- reading files -----------------------------------------------------------------
-
-    def _read(self, source: Any) -> tuple[Document, str | None]:
-        """A file (or stdin) read once: its document and its text as given."""
-        from taskkb.formats import DEFAULT_LIMITS, read_text
-        from taskkb.formats.safexml import read_bounded
-        from taskkb.sources import read_stdin
-
-        if source.path is None:
-            data = read_stdin(DEFAULT_LIMITS.max_bytes)
-            doc = read_text(data, source=source.name)
-        else:
-            data = read_bounded(source.path, DEFAULT_LIMITS)
-            suffix = source.path.suffix.lower()
-            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
-            doc = read_text(data, source=source.name, fmt=fmt, base_dir=source.path.parent)
-        try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError:
-            text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
-        return doc, text
 
     # -- writing -----------------------------------------------------------------------
 
@@ -245,28 +296,25 @@ class KnowledgeBase:
         sources = list(expand(inputs))
         report = IngestReport()
         tags = tuple(tags)
+        reads = _read_all(sources, self.workers)
         for start in range(0, len(sources), batch_size):
             chunk = sources[start : start + batch_size]
             pending: list[_Pending] = []
             prune: dict[str, set[str]] = {}
             for src in chunk:
+                got = next(reads)
                 report.files += 1
-                try:
-                    doc, text = self._read(src)
-                except FormatError as exc:
-                    report.rejected.append({"file": src.name, "reason": str(exc)})
+                if got.error is not None:
+                    report.rejected.append({"file": got.name, "reason": got.error})
                     continue
-                except OSError as exc:
-                    report.rejected.append({"file": src.name, "reason": exc.strerror or str(exc)})
-                    continue
-                label = labels.get(str(src.path.resolve())) if src.path else None
+                label = labels.get(str(src.path.resolve())) if labels and src.path else None
                 cat = category if category is not None else (label or {}).get("category")
                 file_tags = tags or tuple((label or {}).get("tags", ()))
-                for tree in doc.trees:
-                    meta = {"main": tree.id == doc.main_tree_id, "format": doc.format}
-                    pending.append(_Pending(tree, src.name, text, cat, file_tags, meta))
-                if src.path is not None:
-                    prune[src.name] = {t.id for t in doc.trees}
+                for tree in got.trees:
+                    meta = {"main": tree.id == got.main_tree_id, "format": got.format}
+                    pending.append(_Pending(tree, got.name, got.text, cat, file_tags, meta))
+                if got.has_path:
+                    prune[got.name] = {t.id for t in got.trees}
             if pending or prune:
                 with self.store.transaction() as tx:
                     self._write_batch(tx, pending, methods, report, prune)

@@ -50,7 +50,9 @@ def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> 
             else:
                 raise TaskKBError(f"{path}: no such file or directory")
             for f in files:
-                key = f.resolve()
+                # abspath, not resolve(): no system call per file (a file reached through a
+                # link is still stored once: its content hash is the same).
+                key = Path(os.path.abspath(f))
                 if key not in seen:
                     seen.add(key)
                     yield Source(str(f), f)

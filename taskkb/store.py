@@ -242,11 +242,14 @@ class TaskRecord:
         meta: Mapping[str, Any] | None = None,
     ) -> TaskRecord:
         """The record of a tree read from ``source``."""
+        import hashlib
+
+        canonical = tree.canonical_json()  # once: the hash is of this very text
         return cls(
             tree.id,
             source,
-            tree.canonical_json(),
-            tree.content_hash,
+            canonical,
+            hashlib.sha256(canonical.encode("utf-8")).hexdigest(),
             source_xml,
             category,
             tuple(tags),

@@ -45,6 +45,9 @@ class Kind(StrEnum):
         return self in (Kind.SEQUENCE, Kind.FALLBACK, Kind.PARALLEL, Kind.CONTROL)
 
 
+_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
+
+
 class TreeError(ValueError):
     """A tree operation was asked something the tree cannot give (bad path, bad node)."""
 
@@ -95,22 +98,30 @@ class Node:
     _hash: int = field(default=0, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.kind, Kind):
-            object.__setattr__(self, "kind", Kind(self.kind))
-        if isinstance(self.ports, Mapping):
-            object.__setattr__(self, "ports", tuple(sorted(self.ports.items())))
-        elif list(self.ports) != sorted(self.ports):
-            object.__setattr__(self, "ports", tuple(sorted(self.ports)))
-        if not isinstance(self.children, tuple):
-            object.__setattr__(self, "children", tuple(self.children))
-        if self.kind.is_leaf_kind and self.children:
-            raise TreeError(f"{self.kind.value} node {self.id!r} cannot have children")
-        if self.kind is Kind.DECORATOR and len(self.children) > 1:
-            raise TreeError(f"decorator {self.id!r} has {len(self.children)} children, not one")
-        if self.kind is Kind.SUBTREE and len(self.children) > 1:
-            raise TreeError(f"sub-tree reference {self.id!r} has more than one child")
+        # On the ingest hot path: concrete-type checks first, the general cases after.
+        kind = self.kind
+        if type(kind) is not Kind:
+            kind = Kind(kind)
+            object.__setattr__(self, "kind", kind)
+        ports = self.ports
+        if type(ports) is not tuple:
+            items = ports.items() if isinstance(ports, Mapping) else ports
+            object.__setattr__(self, "ports", tuple(sorted(items)))
+        elif len(ports) > 1 and list(ports) != sorted(ports):
+            object.__setattr__(self, "ports", tuple(sorted(ports)))
+        children = self.children
+        if type(children) is not tuple:
+            children = tuple(children)
+            object.__setattr__(self, "children", children)
+        if children:
+            if kind in _LEAF_KINDS:
+                raise TreeError(f"{kind.value} node {self.id!r} cannot have children")
+            if len(children) > 1 and kind is Kind.DECORATOR:
+                raise TreeError(f"decorator {self.id!r} has {len(children)} children, not one")
+            if len(children) > 1 and kind is Kind.SUBTREE:
+                raise TreeError(f"sub-tree reference {self.id!r} has more than one child")
         object.__setattr__(
-            self, "_hash", hash((self.kind, self.id, self.name, self.ports, self.children))
+            self, "_hash", hash((kind, self.id, self.name, self.ports, children))
         )
 
     def __hash__(self) -> int:
