@@ -86,14 +86,20 @@ class VectorIndex:
         else:
             raise ValueError(f"unknown index kind {kind!r}: 'flat' or 'hnsw'")
         self._faiss = faiss.IndexIDMap2(base)
-        self._norms: dict[int, float] = {}
+        # Task ids (ascending) and their original norms: arrays, not a dict, so that a saved
+        # index of a million vectors loads without building a million Python objects.
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._norms = np.zeros(0, dtype=np.float64)
         self.max_id = 0
 
     def __len__(self) -> int:
         return int(self._faiss.ntotal)
 
     def __contains__(self, task_id: object) -> bool:
-        return isinstance(task_id, int) and task_id in self._norms
+        if not isinstance(task_id, int | np.integer):
+            return False
+        at = int(np.searchsorted(self._ids, task_id))
+        return at < len(self._ids) and int(self._ids[at]) == task_id
 
     def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
         """Add vectors under database ids (ids new to the index)."""
@@ -104,7 +110,10 @@ class VectorIndex:
         if unit.shape[1] != self.dim:
             raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {self.dim}")
         self._faiss.add_with_ids(unit, ids)
-        self._norms.update(zip(ids.tolist(), norms.tolist(), strict=True))
+        all_ids = np.concatenate([self._ids, ids])
+        order = np.argsort(all_ids, kind="stable")
+        self._ids = all_ids[order]
+        self._norms = np.concatenate([self._norms, norms])[order]
         self.max_id = max(self.max_id, int(ids.max()))
 
     def remove(self, ids: Iterable[int]) -> bool:
@@ -114,13 +123,17 @@ class VectorIndex:
             return False
         if len(wanted):
             self._faiss.remove_ids(wanted)
-            for i in wanted.tolist():
-                self._norms.pop(i, None)
+            keep = ~np.isin(self._ids, wanted)
+            self._ids, self._norms = self._ids[keep], self._norms[keep]
         return True
 
     def norm_of(self, ids: np.ndarray) -> np.ndarray:
         """The original (pre-normalisation) norms of ids."""
-        return np.array([self._norms.get(int(i), 0.0) for i in ids], dtype=np.float64)
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self._ids) == 0 or len(ids) == 0:
+            return np.zeros(len(ids), dtype=np.float64)
+        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
+        return np.where(self._ids[at] == ids, self._norms[at], 0.0)
 
     def search(
         self,
@@ -186,8 +199,8 @@ class VectorIndex:
         import faiss
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        ids = np.fromiter(self._norms.keys(), dtype="<i8", count=len(self._norms))
-        norms = np.fromiter(self._norms.values(), dtype="<f8", count=len(self._norms))
+        ids = self._ids.astype("<i8")
+        norms = self._norms.astype("<f8")
         head = json.dumps(asdict(manifest)).encode()
         parts = [
             _MAGIC,
@@ -232,7 +245,8 @@ class VectorIndex:
         self.dim = manifest.dim
         self.kind = "hnsw" if manifest.kind == "hnsw" else "flat"
         self._faiss = index
-        self._norms = dict(zip(ids.tolist(), norms.tolist(), strict=True))
+        order = np.argsort(ids, kind="stable")
+        self._ids, self._norms = ids[order], norms[order]
         self.max_id = int(ids.max()) if n else 0
         return self, manifest
 

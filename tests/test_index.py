@@ -1,0 +1,89 @@
+"""The FAISS index wrapper against brute-force numpy, and its file format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taskkb.index import Manifest, VectorIndex
+from taskkb.similarity import angular_from_cosine
+
+
+@pytest.fixture
+def data():
+    rng = np.random.default_rng(1)
+    vectors = rng.normal(size=(500, 16)).astype(np.float32) * rng.uniform(0.5, 3, (500, 1))
+    ids = np.arange(1000, 1500, dtype=np.int64)
+    return ids, vectors
+
+
+def brute(vectors: np.ndarray, ids: np.ndarray, q: np.ndarray, k: int):
+    unit = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+    cos = unit @ (q / np.linalg.norm(q))
+    order = np.argsort(-cos)[:k]
+    return ids[order], cos[order]
+
+
+def test_flat_search_is_exact(data) -> None:
+    ids, vectors = data
+    index = VectorIndex(16)
+    index.add(ids[:300], vectors[:300])
+    index.add(ids[300:], vectors[300:])
+    q = vectors[7] + 0.1
+    hits = index.search(q, 10)[0]
+    want_ids, want_cos = brute(vectors, ids, q, 10)
+    assert hits.ids.tolist() == want_ids.tolist()
+    np.testing.assert_allclose(hits.cosine, want_cos, atol=1e-5)
+    np.testing.assert_allclose(hits.angular, angular_from_cosine(want_cos), atol=1e-5)
+
+
+def test_exclude_allow_norms_and_remove(data) -> None:
+    ids, vectors = data
+    index = VectorIndex(16)
+    index.add(ids, vectors)
+    hits = index.search(vectors[0], 5, exclude=[int(ids[0])])[0]
+    assert int(ids[0]) not in hits.ids.tolist() and len(hits.ids) == 5
+    allowed = ids[100:120]
+    only = index.search(vectors[0], 5, allow=allowed)[0]
+    assert set(only.ids.tolist()) <= set(allowed.tolist())
+    np.testing.assert_allclose(index.norm_of(ids[[3, 9]]),
+                               np.linalg.norm(vectors[[3, 9]], axis=1), rtol=1e-6)
+    assert index.norm_of(np.array([7])).tolist() == [0.0]
+    assert 1003 in index and 7 not in index
+    assert index.remove([1003, 1004])
+    assert len(index) == 498 and 1003 not in index
+    assert 1003 not in index.search(vectors[3], 3)[0].ids.tolist()
+
+
+def test_hnsw_recall_and_no_removal(data) -> None:
+    ids, vectors = data
+    index = VectorIndex(16, "hnsw", ef_search=128)
+    index.add(ids, vectors)
+    found = 0
+    for i in range(0, 500, 25):
+        want, _ = brute(vectors, ids, vectors[i], 10)
+        found += len(set(want.tolist()) & set(index.search(vectors[i], 10)[0].ids.tolist()))
+    assert found / (20 * 10) >= 0.95
+    assert index.remove([1000]) is False  # HNSW cannot remove: the caller rebuilds
+
+
+def test_save_load_roundtrip_and_damage(tmp_path: Path, data) -> None:
+    ids, vectors = data
+    index = VectorIndex(16)
+    index.add(ids, vectors)
+    path = tmp_path / "i.faiss"
+    manifest = Manifest("flat", "word", "m:16:abc", 16, len(index), index.max_id, 42)
+    index.save(path, manifest)
+    loaded, got = VectorIndex.load(path)
+    assert got == manifest and len(loaded) == 500 and loaded.max_id == 1499
+    q = vectors[11]
+    assert loaded.search(q, 5)[0].ids.tolist() == index.search(q, 5)[0].ids.tolist()
+    np.testing.assert_allclose(loaded.norm_of(ids), index.norm_of(ids))
+    raw = path.read_bytes()
+    for damaged in (raw[: len(raw) // 2], b"not an index", raw[:40]):
+        path.write_bytes(damaged)
+        with pytest.raises(ValueError):
+            VectorIndex.load(path)
+    assert not list(tmp_path.glob("*.tmp"))  # atomic writes leave no temporary files
