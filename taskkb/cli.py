@@ -213,10 +213,18 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
     given = [x is not None for x in (query_file, task_id, text)]
     if sum(given) != 1:
         raise click.UsageError("give exactly one query: a tree file, --id N or --text TEXT")
-    query = pick_tree(query_file, tree_id) if query_file else task_id if task_id is not None \
-        else text
-    kb = _kb(ctx)
-    results = kb.similar(query, k, method=method, measure=measure, category=category)
+    results = None
+    if task_id is not None and category is None:
+        from taskkb.quick import similar_by_id  # no SQLAlchemy when the index is current
+
+        root = ctx.find_root().obj
+        results = similar_by_id(root["db"], task_id, k, method=method, measure=measure,
+                                index_kind=root["index_kind"])
+    if results is None:
+        query = pick_tree(query_file, tree_id) if query_file else task_id \
+            if task_id is not None else text
+        results = _kb(ctx).similar(query, k, method=method, measure=measure,
+                                   category=category)
     if as_json:
         click.echo(json.dumps([{"rank": r.rank, "id": r.id, "tree": r.tree,
                                 "category": r.category, "score": r.score,

@@ -461,6 +461,8 @@ class KnowledgeBase:
     # -- indexes -----------------------------------------------------------------------
 
     def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
+        from taskkb.location import index_dir_of, index_file
+
         if self._index_dir is not None:
             base = self._index_dir
         else:
@@ -468,8 +470,7 @@ class KnowledgeBase:
 
             url = make_url(self.store.url)
             if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
-                db = Path(url.database)
-                base = db.with_name(db.name + ".index")
+                base = index_dir_of(Path(url.database))
             elif url.get_backend_name() == "sqlite":
                 return None  # in-memory database: in-memory index
             else:
@@ -477,8 +478,7 @@ class KnowledgeBase:
 
                 digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
                 base = Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in model_name)
-        return base / f"{name}-{safe}-{checksum[:12]}-{self.index_kind}.faiss"
+        return index_file(base, name, model_name, checksum, self.index_kind)
 
     def sync_index(self, name: str = "word", *, save: bool = False) -> VectorIndex:
         """The index of a method, caught up with the store (any process's writes)."""
@@ -682,8 +682,6 @@ class KnowledgeBase:
         """The stored tasks nearest a vector (see :meth:`similar`)."""
         import numpy as np
 
-        from taskkb.similarity import angular_from_cosine
-
         if k < 1:
             raise TaskKBError("k must be at least 1")
         if measure not in ("angular", "magnitude"):
@@ -700,27 +698,50 @@ class KnowledgeBase:
             allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
             if len(allow) == 0:
                 raise TaskKBError(f"no task has category {category!r}")
-        pool = k * RERANK_POOL if measure == "magnitude" else k
-        hits = index.search(np.asarray(vector)[None, :], pool, exclude=exclude, allow=allow)[0]
-        qnorm = float(np.linalg.norm(vector))
-        norms = index.norm_of(hits.ids)
-        biggest = np.maximum(norms, qnorm)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            magnitude = np.where(biggest > 0, 1 - np.abs(norms - qnorm) / biggest, 1.0)
-        angular = angular_from_cosine(hits.cosine)
-        order = np.arange(len(hits.ids))
-        if measure == "magnitude":
-            order = np.lexsort((-angular, -magnitude))[:k]
-        tasks = {t.id: t for t in self.store.get_tasks(hits.ids[order].tolist())}
+        ranked = rank_hits(index, np.asarray(vector), k, measure, exclude=exclude, allow=allow)
+        tasks = {t.id: t for t in self.store.get_tasks([r[0] for r in ranked])}
         results = []
-        for rank, i in enumerate(order, start=1):
-            task = tasks.get(int(hits.ids[i]))
+        for rank, (task_id, score, angular, magnitude) in enumerate(ranked, start=1):
+            task = tasks.get(task_id)
             if task is None:
                 continue  # removed by another process since the index was caught up
-            score = magnitude[i] if measure == "magnitude" else angular[i]
-            results.append(Result(rank, task.id, task.tree_id, task.category, float(score),
-                                  float(angular[i]), float(magnitude[i]), task.source))
+            results.append(Result(rank, task.id, task.tree_id, task.category, score, angular,
+                                  magnitude, task.source))
         return results
+
+
+def rank_hits(
+    index: VectorIndex,
+    vector: np.ndarray,
+    k: int,
+    measure: Measure,
+    *,
+    exclude: Iterable[int] = (),
+    allow: np.ndarray | None = None,
+) -> list[tuple[int, float, float, float]]:
+    """``(task id, score, angular, magnitude)`` of the best ``k`` by a measure (see
+    :meth:`KnowledgeBase.similar` for how magnitude re-ranks the angular neighbours)."""
+    import numpy as np
+
+    from taskkb.similarity import angular_from_cosine
+
+    pool = k * RERANK_POOL if measure == "magnitude" else k
+    hits = index.search(vector[None, :], pool, exclude=exclude, allow=allow)[0]
+    qnorm = float(np.linalg.norm(vector))
+    norms = index.norm_of(hits.ids)
+    biggest = np.maximum(norms, qnorm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        magnitude = np.where(biggest > 0, 1 - np.abs(norms - qnorm) / biggest, 1.0)
+    angular = angular_from_cosine(hits.cosine)
+    order = np.arange(len(hits.ids))
+    if measure == "magnitude":
+        order = np.lexsort((-angular, -magnitude))[:k]
+    return [
+        (int(hits.ids[i]),
+         float(magnitude[i] if measure == "magnitude" else angular[i]),
+         float(angular[i]), float(magnitude[i]))
+        for i in order
+    ]
 
 
 def _manifest_labels(inputs: Sequence[str]) -> dict[str, dict[str, Any]]:

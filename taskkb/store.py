@@ -65,14 +65,12 @@ from sqlalchemy import (
 from sqlalchemy.engine import Connection, Engine
 
 from taskkb.errors import TaskKBError
+from taskkb.location import DB_ENV, default_db_path
 
 if TYPE_CHECKING:
     import numpy as np
 
     from taskkb.tree import Tree
-
-DB_ENV = "TASKKB_DB"
-"""Environment variable naming the database (a path or a SQLAlchemy URL)."""
 
 STDIN_SOURCE = "-"
 """The ``source`` of trees read from standard input: never matched for in-place updates."""
@@ -334,13 +332,6 @@ class UpgradeResult:
 
 
 # -- URLs and engines ---------------------------------------------------------------------
-
-
-def default_db_path() -> Path:
-    """``platformdirs.user_data_dir("taskkb")/taskkb.sqlite``."""
-    import platformdirs
-
-    return Path(platformdirs.user_data_dir("taskkb")) / "taskkb.sqlite"
 
 
 def resolve_url(db: str | os.PathLike[str] | None = None) -> str:

@@ -1,0 +1,52 @@
+"""Where a knowledge base and its index files live, without importing SQLAlchemy.
+
+Kept apart from :mod:`taskkb.store` so that the fast read-only query path
+(:mod:`taskkb.quick`) can find a SQLite file and its index in a few milliseconds.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+DB_ENV = "TASKKB_DB"
+"""Environment variable naming the database (a path or a SQLAlchemy URL)."""
+
+
+def default_db_path() -> Path:
+    """``platformdirs.user_data_dir("taskkb")/taskkb.sqlite``."""
+    import platformdirs
+
+    return Path(platformdirs.user_data_dir("taskkb")) / "taskkb.sqlite"
+
+
+def db_spec(db: str | os.PathLike[str] | None) -> str:
+    """``db``, else ``$TASKKB_DB``, else "" (the default file)."""
+    value = os.fspath(db).strip() if db is not None else ""
+    return value or os.environ.get(DB_ENV, "").strip()
+
+
+def sqlite_file(db: str | os.PathLike[str] | None) -> Path | None:
+    """The SQLite file a database spec names (a plain path or ``sqlite:///``), else None."""
+    value = db_spec(db)
+    if not value:
+        return default_db_path()
+    if value.startswith("sqlite:///"):
+        rest = value[len("sqlite:///"):]
+        if not rest or rest.startswith(":memory:") or "?" in rest:
+            return None
+        return Path("/" + rest.lstrip("/")) if value.startswith("sqlite:////") else Path(rest)
+    if "://" in value:
+        return None
+    return Path(value).expanduser().resolve()
+
+
+def index_file(base: Path, method: str, model_name: str, checksum: str, kind: str) -> Path:
+    """The index file of one (method, model, kind) in the directory ``base``."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in model_name)
+    return base / f"{method}-{safe}-{checksum[:12]}-{kind}.faiss"
+
+
+def index_dir_of(db_file: Path) -> Path:
+    """The directory beside a SQLite file where its index files live."""
+    return db_file.with_name(db_file.name + ".index")

@@ -1,0 +1,56 @@
+"""The fast read-only `similar --id` path gives exactly the full path's answers, or steps
+aside (None) whenever it cannot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from taskkb import quick, store
+from taskkb.kb import KnowledgeBase
+from taskkb.quick import similar_by_id
+from taskkb.tree import Kind, Node, Tree
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_schema_head_is_the_store_s() -> None:
+    assert quick.SCHEMA_HEAD == store.SCHEMA_HEAD
+
+
+@pytest.fixture
+def db(tmp_path: Path) -> Path:
+    path = tmp_path / "kb.sqlite"
+    with KnowledgeBase(path) as kb:
+        kb.ingest([str(ROOT / "corpus" / "train"), str(ROOT / "corpus" / "test")])
+    return path
+
+
+@pytest.mark.parametrize("measure", ["angular", "magnitude"])
+def test_same_answers_as_the_knowledge_base(db: Path, measure: str) -> None:
+    with KnowledgeBase(db) as kb:
+        for task_id in (1, 17, 44):
+            full = kb.similar(task_id, 7, measure=measure)
+            fast = similar_by_id(str(db), task_id, 7, measure=measure)
+            assert fast is not None
+            assert [(r.id, r.tree, r.category, r.source) for r in fast] == \
+                [(r.id, r.tree, r.category, r.source) for r in full]
+            assert [r.score for r in fast] == pytest.approx([r.score for r in full], abs=1e-9)
+
+
+def test_steps_aside_when_it_cannot_answer_exactly(db: Path, tmp_path: Path) -> None:
+    assert similar_by_id(str(db), 99999, 5) is None  # unknown id: the full path says so
+    assert similar_by_id(str(db), 1, 5, method="sentence") is None
+    assert similar_by_id("postgresql+psycopg://u@127.0.0.1:1/x", 1, 5) is None
+    assert similar_by_id(str(tmp_path / "absent.sqlite"), 1, 5) is None
+    with KnowledgeBase(db) as kb:  # a write that no index has seen yet
+        kb.store.add_tasks([store.TaskRecord.from_tree(
+            Tree("New", Node(Kind.ACTION, "WeldSeam")), "-")])
+    assert similar_by_id(str(db), 1, 5) is None
+    with KnowledgeBase(db) as kb:
+        kb.sync_index("word", save=True)
+    assert similar_by_id(str(db), 1, 5) is not None
+    for f in (db.parent / "kb.sqlite.index").glob("*.faiss"):
+        f.write_bytes(b"broken")
+    assert similar_by_id(str(db), 1, 5) is None
