@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -37,9 +37,6 @@ DEFAULT_BATCH = 200
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
 RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
-# Reading and parsing files is the costliest step of an ingest; from this many files on it is
-# spread over worker processes (fork, so nothing is re-imported).
-PARALLEL_MIN_FILES = 256
 
 
 @dataclass(frozen=True)
@@ -111,7 +108,7 @@ class _LiveIndex:
 
 @dataclass(frozen=True)
 class _Read:
-    """One input file as a worker read it: its trees, or why it was rejected."""
+    """One input file as read: its trees, or why it was rejected."""
 
     name: str
     has_path: bool
@@ -123,7 +120,7 @@ class _Read:
 
 
 def _read_source(source: Any) -> _Read:
-    """Read and parse one input (in this process or a worker); never raises for bad input."""
+    """Read and parse one input; never raises for bad input (it is reported instead)."""
     from taskkb.formats import DEFAULT_LIMITS, read_text
     from taskkb.formats.safexml import read_bounded
     from taskkb.sources import read_stdin
@@ -149,27 +146,13 @@ def _read_source(source: Any) -> _Read:
                  doc.format, text)
 
 
-def _read_all(sources: list[Any], workers: int) -> Iterator[_Read]:
-    """Every source read, in order: by a pool of forked workers when that pays."""
-    import os
-
-    parallel = (workers > 1 and len(sources) >= PARALLEL_MIN_FILES
-                and all(s.path is not None for s in sources)
-                and "fork" in _start_methods())
-    if not parallel:
-        yield from map(_read_source, sources)
-        return
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(min(workers, os.cpu_count() or 1)) as pool:
-        yield from pool.imap(_read_source, sources, chunksize=64)
-
-
-def _start_methods() -> list[str]:
-    import multiprocessing
-
-    return multiprocessing.get_all_start_methods()
+def ref_map(tree: Tree) -> dict[str, bool]:
+    """Every ``SubTree`` ID the tree uses, with whether every use of it is linked (one walk)."""
+    refs: dict[str, bool] = {}
+    for _, n in tree.walk():
+        if n.kind is Kind.SUBTREE:
+            refs[n.id] = refs.get(n.id, True) and bool(n.children)
+    return refs
 
 
 def unresolved_ids(tree: Tree) -> set[str]:
@@ -204,8 +187,6 @@ class KnowledgeBase:
         index_dir: where index files live (default: beside a SQLite file, else the user
             cache dir).
         methods: embedding methods by name, or ready method objects (for custom models).
-        workers: processes that read and parse files during a large ingest (default: one
-            per core; 1 reads in this process).
     """
 
     def __init__(
@@ -215,10 +196,7 @@ class KnowledgeBase:
         index_kind: Literal["flat", "hnsw"] = "flat",
         index_dir: str | Path | None = None,
         methods: Mapping[str, EmbeddingMethod] | None = None,
-        workers: int | None = None,
     ) -> None:
-        import os
-
         from taskkb.store import open_store
 
         self.store: Store = open_store(db)
@@ -226,7 +204,6 @@ class KnowledgeBase:
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
         self._indexes: dict[str, _LiveIndex] = {}
-        self.workers = workers if workers is not None else (os.cpu_count() or 1)
 
     def close(self) -> None:
         """Release the database connections."""
@@ -296,7 +273,7 @@ class KnowledgeBase:
         sources = list(expand(inputs))
         report = IngestReport()
         tags = tuple(tags)
-        reads = _read_all(sources, self.workers)
+        reads = map(_read_source, sources)
         for start in range(0, len(sources), batch_size):
             chunk = sources[start : start + batch_size]
             pending: list[_Pending] = []
@@ -399,15 +376,7 @@ class KnowledgeBase:
             batch = method.embed(trees)
             model = tx.get_or_create_model(batch.model)
             tx.put_vectors(name, model.id, ids, batch.vectors)
-        refs: dict[int, dict[str, bool]] = {}
-        for task_id, tree in items:
-            linked = subtree_ids(tree)
-            if linked:
-                loose = unresolved_ids(tree)
-                refs[task_id] = {ref: ref not in loose for ref in linked}
-            else:
-                refs[task_id] = {}
-        tx.set_refs_many(refs)
+        tx.set_refs_many({task_id: ref_map(tree) for task_id, tree in items})
 
     def _update_dependents(
         self, tx: Transaction, fresh: list[tuple[int, Tree]], methods: Sequence[str]

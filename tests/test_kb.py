@@ -316,18 +316,3 @@ def test_hnsw_index_agrees_with_exact_and_survives_updates(tmp_path: Path):
         top = hnsw.search_vector(target, k=1)[0]
         assert top.tree == "T8_0" and top.score == pytest.approx(1.0, abs=1e-5)
         assert len(hnsw.sync_index("word")) == 150
-
-
-def test_parallel_reading_stores_exactly_what_serial_reading_does(tmp_path: Path):
-    from taskkb.kb import PARALLEL_MIN_FILES
-
-    write_library(tmp_path / "lib", PARALLEL_MIN_FILES + 40, seed=11)
-    (tmp_path / "lib" / "broken.xml").write_text("<root>")
-    stored = []
-    for workers in (1, 2):
-        with KnowledgeBase(tmp_path / f"kb{workers}.sqlite", workers=workers) as kb:
-            report = kb.ingest([str(tmp_path / "lib")], batch_size=50)
-            assert [Path(r["file"]).name for r in report.rejected] == ["broken.xml"]
-            stored.append([(t.id, t.tree_id, t.content_hash, t.source)
-                           for t in kb.store.find_tasks()])
-    assert stored[0] == stored[1] and len(stored[0]) == PARALLEL_MIN_FILES + 40

@@ -347,6 +347,7 @@ class _Builder:
     source: str
     chain: tuple[str, ...]
     tree_id: str = ""
+    has_refs: bool = False  # a SubTree node was built: the trees need linking
 
     def err(self, reason: str, line: int | None) -> FormatError:
         return _err(reason, self.source, line, self.chain)
@@ -383,8 +384,10 @@ class _Builder:
         if kind is Kind.DECORATOR and n != 1:
             raise self.err(f"decorator {node_id!r} must have exactly one child (it has {n})",
                            line)
-        if kind is Kind.SUBTREE and n:
-            raise self.err(f"sub-tree reference {node_id!r} cannot have children", line)
+        if kind is Kind.SUBTREE:
+            if n:
+                raise self.err(f"sub-tree reference {node_id!r} cannot have children", line)
+            self.has_refs = True
         if kind.is_composite and not n:
             raise self.err(f"control node {node_id!r} has no children", line)
         children = tuple(self.node(c) for c in kids)
@@ -433,10 +436,14 @@ def read_btcpp(
             where[tree_id] = (f.source, line)
 
     included: list[Tree] = []
+    has_refs = False
     for f in files:
         builder = _Builder(model, where, f.source, f.chain)
         included.extend(builder.tree(*t) for t in f.trees)
-    own = [_Builder(model, where, source, ()).tree(*t) for t in top.trees]
+        has_refs |= builder.has_refs
+    top_builder = _Builder(model, where, source, ())
+    own = [top_builder.tree(*t) for t in top.trees]
+    has_refs |= top_builder.has_refs
 
     warnings: list[str] = []
     main: str | None
@@ -450,10 +457,14 @@ def read_btcpp(
                 f" <BehaviorTree>; main tree taken to be {main!r}"
             )
 
-    library = {t.id: t for t in (*included, *own)}
-    linked = resolve_subtrees(own, library, limits=limits, source=source, locate=where)
-    linked_inc = resolve_subtrees(included, library, limits=limits, source=source,
-                                  locate=where)
+    if has_refs:
+        library = {t.id: t for t in (*included, *own)}
+        linked = resolve_subtrees(own, library, limits=limits, source=source, locate=where)
+        linked_inc = resolve_subtrees(included, library, limits=limits, source=source,
+                                      locate=where)
+    else:  # nothing to link (most files): the trees are final as built
+        linked = Resolved(tuple(own), frozenset())
+        linked_inc = Resolved(tuple(included), frozenset())
     missing = tuple(m for f in (top, *files) for m in f.missing)
     return Document(
         trees=linked.trees,
