@@ -26,6 +26,9 @@ from taskkb.tree import Node
 NamePolicy = Literal["informative", "always", "never"]
 
 _SEPARATORS = re.compile(r"[\s_\-./:\\,;|()\[\]{}'\"`]+")
+# The same rule as _split_chunk, for ASCII text, in C: an acronym (capitals not followed by a
+# lowercase letter), a capitalised or lowercase word, or a run of digits.
+_ASCII_WORD = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 _PLACEHOLDER_NAMES = frozenset({"", "unnamed", "noname", "none", "null", "node", "default"})
 
 
@@ -34,7 +37,7 @@ def split_identifier(text: str, lowercase: bool = True) -> list[str]:
     words: list[str] = []
     for chunk in _SEPARATORS.split(text):
         if chunk:
-            words.extend(_split_chunk(chunk))
+            words.extend(_ASCII_WORD.findall(chunk) if chunk.isascii() else _split_chunk(chunk))
     return [w.lower() for w in words] if lowercase else words
 
 

@@ -63,3 +63,16 @@ def test_rule_is_a_parameter() -> None:
         Node(Kind.ACTION, "MoveBase", name="go_to_kitchen")
     ) == ("move", "base")
     assert TextRule().phrase(Node(Kind.ACTION, "FillWater")) == "fill water"
+
+
+def test_ascii_fast_path_splits_like_the_general_rule() -> None:
+    import random
+    import string
+
+    from taskkb.text import _ASCII_WORD, _split_chunk
+
+    rng = random.Random(0)
+    pool = string.ascii_letters[:6] + "ABCDEF12" + string.digits + "!#%&*+<=>?@^~"
+    for _ in range(20000):
+        chunk = "".join(rng.choice(pool) for _ in range(rng.randint(1, 14)))
+        assert _ASCII_WORD.findall(chunk) == _split_chunk(chunk), chunk

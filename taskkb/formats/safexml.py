@@ -219,8 +219,20 @@ def parse_xml(
     return root
 
 
+LIBXML2_MAX_DEPTH = 256  # libxml2's own nesting limit when huge_tree is off
+
+
 def _check_depth(root: etree._Element, source: str, limits: FormatLimits) -> None:
     """Element nesting and element count within limits (iterative: no recursion)."""
+    if limits.max_depth >= LIBXML2_MAX_DEPTH:
+        # libxml2 already refused anything deeper (without huge_tree it stops at 256
+        # levels): only the count is left to check, at C speed.
+        count = sum(1 for _ in root.iter())
+        if count > limits.max_nodes:
+            raise FormatError(
+                f"more than {limits.max_nodes} elements (the node limit)", source, None
+            )
+        return
     count = 0
     stack: list[tuple[etree._Element, int]] = [(root, 1)]
     while stack:
