@@ -27,6 +27,8 @@ import numpy as np
 from taskkb.similarity import angular_from_cosine
 
 IndexKind = Literal["flat", "hnsw"]
+BATCH_FOR_THREADS = 64  # queries at once from which FAISS may use every core
+DEFAULT_THREADS = os.cpu_count() or 1
 MANIFEST_VERSION = 1
 
 
@@ -167,6 +169,9 @@ class VectorIndex:
                 if self.kind == "hnsw"
                 else faiss.SearchParameters(sel=selector)
             )
+        # A few queries run faster on one thread: OpenMP's start-up and the second core
+        # (often a hyper-thread) cost more than they bring (bench/bench_query.py).
+        faiss.omp_set_num_threads(1 if unit.shape[0] < BATCH_FOR_THREADS else DEFAULT_THREADS)
         cos, ids = self._faiss.search(unit, want, params=params)
         out = []
         for row_cos, row_ids in zip(cos, ids, strict=True):
