@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 
 from taskkb.catalog import canonical_id
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
-from taskkb.methods.word import DEFAULT_DECAY
+from taskkb.methods.word import DEFAULT_DECAY, phrase_vectors
 from taskkb.methods.word import path_weight as word_path_weight
 from taskkb.text import DEFAULT_RULE, TextRule, split_identifier
 from taskkb.tree import Kind, Node, Path, parse_path
@@ -422,39 +422,8 @@ class TypedMethod:
     def _phrase_vectors(
         self, phrases: list[tuple[str, ...]]
     ) -> tuple[np.ndarray, list[tuple[str, ...]], list[bool]]:
-        """Eq. (1) for each phrase, ``(P, d)``, with its unknown words and whether any word
-        was known; one sparse product, as the word method does."""
-        import numpy as np
-        from scipy import sparse
-
-        wv = self._wv()
-        word_ids: dict[int, int] = {}
-        p_rows: list[int] = []
-        p_cols: list[int] = []
-        p_vals: list[float] = []
-        oov: list[tuple[str, ...]] = []
-        known_any: list[bool] = []
-        for pid, words in enumerate(phrases):
-            idx = wv.indices(words)
-            known = [i for i in idx if i is not None]
-            oov.append(tuple(w for w, i in zip(words, idx, strict=True) if i is None))
-            known_any.append(bool(known))
-            for i in known:
-                p_rows.append(pid)
-                p_cols.append(word_ids.setdefault(i, len(word_ids)))
-                p_vals.append(1.0 / len(known))
-        used = np.fromiter(word_ids, dtype=np.int64, count=len(word_ids))
-        order = np.argsort(used, kind="stable")
-        rank = np.empty(len(used), dtype=np.int64)
-        rank[order] = np.arange(len(used))
-        word_matrix = (np.asarray(wv.vectors[used[order]], dtype=np.float64) if len(used)
-                       else np.zeros((0, wv.dim)))
-        phrase_matrix = sparse.csr_matrix(
-            (p_vals, (p_rows, rank[np.asarray(p_cols, dtype=np.int64)] if p_cols else [])),
-            shape=(len(phrases), len(used)),
-        )
-        vectors = np.asarray(phrase_matrix @ word_matrix, dtype=np.float64)
-        return vectors.reshape(len(phrases), wv.dim), oov, known_any
+        """Eq. (1) for each phrase (see :func:`taskkb.methods.word.phrase_vectors`)."""
+        return phrase_vectors(self._wv(), phrases)
 
     def embed_one(self, tree: TreeLike) -> EmbeddingBatch:
         """Embed a single tree (a batch of one)."""

@@ -39,6 +39,8 @@ from taskkb.text import DEFAULT_RULE, TextRule
 from taskkb.tree import Kind, Node, Path, parse_path
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from taskkb.encoders.identity import ModelIdentity
     from taskkb.encoders.words import WordVectors
 
@@ -88,6 +90,48 @@ def leaf_terms(
         for i, child in enumerate(kids):
             stack.append((child, share * exp(-i / decay)))
     return terms
+
+
+def phrase_vectors(
+    wv: WordVectors, phrases: list[tuple[str, ...]]
+) -> tuple[np.ndarray, list[tuple[str, ...]], list[bool]]:
+    """Eq. (1) for each phrase at once, ``(P, dim)`` float64, with each phrase's unknown words
+    and whether any of its words was known (else its row is zero).
+
+    One sparse ``phrases x words`` matrix (each known word weighs ``1/|known words|``) times
+    the slice of the model those words use; the rows are read in ascending order, which is
+    faster on the default model's memory map.
+    """
+    import numpy as np
+    from scipy import sparse
+
+    word_ids: dict[int, int] = {}  # model row -> local column, first seen first
+    rows: list[int] = []
+    cols: list[int] = []
+    vals: list[float] = []
+    oov: list[tuple[str, ...]] = []
+    known_any: list[bool] = []
+    for pid, words in enumerate(phrases):
+        idx = wv.indices(words)
+        known = [i for i in idx if i is not None]
+        oov.append(tuple(w for w, i in zip(words, idx, strict=True) if i is None))
+        known_any.append(bool(known))
+        for i in known:
+            rows.append(pid)
+            cols.append(word_ids.setdefault(i, len(word_ids)))
+            vals.append(1.0 / len(known))
+    used = np.fromiter(word_ids, dtype=np.int64, count=len(word_ids))
+    order = np.argsort(used, kind="stable")
+    rank = np.empty(len(used), dtype=np.int64)
+    rank[order] = np.arange(len(used))
+    word_matrix = (np.asarray(wv.vectors[used[order]], dtype=np.float64) if len(used)
+                   else np.zeros((0, wv.dim)))
+    matrix = sparse.csr_matrix(
+        (vals, (rows, rank[np.asarray(cols, dtype=np.int64)] if cols else [])),
+        shape=(len(phrases), len(used)),
+    )
+    vectors = np.asarray(matrix @ word_matrix, dtype=np.float64)
+    return vectors.reshape(len(phrases), wv.dim), oov, known_any
 
 
 def path_weight(tree: TreeLike, path: str | Path, decay: float = DEFAULT_DECAY) -> float:
@@ -167,40 +211,10 @@ class WordMethod:
                 seen.add(pid)
             tree_phrases.append(seen)
 
-        # Phrases -> known words (Eq. 1): each known word gets 1/|known words|.
-        word_ids: dict[int, int] = {}  # model row -> local column
-        p_rows: list[int] = []
-        p_cols: list[int] = []
-        p_vals: list[float] = []
-        phrase_oov: list[tuple[str, ...]] = []
-        phrase_known: list[bool] = []
-        for pid, words in enumerate(phrase_ids):
-            idx = wv.indices(words)
-            known = [i for i in idx if i is not None]
-            phrase_oov.append(tuple(w for w, i in zip(words, idx, strict=True) if i is None))
-            phrase_known.append(bool(known))
-            for i in known:
-                p_rows.append(pid)
-                p_cols.append(word_ids.setdefault(i, len(word_ids)))
-                p_vals.append(1.0 / len(known))
-
-        n, n_phrases, n_words = len(trees), len(phrase_ids), len(word_ids)
-        used = np.fromiter(word_ids, dtype=np.int64, count=n_words)
-        word_matrix = np.asarray(wv.vectors[np.sort(used)] if n_words else
-                                 np.zeros((0, wv.dim)), dtype=np.float64)
-        # Columns were numbered in first-seen order; the rows were fetched sorted (faster on a
-        # memory map), so renumber the columns to match.
-        order = np.argsort(used, kind="stable")
-        rank = np.empty(n_words, dtype=np.int64)
-        rank[order] = np.arange(n_words)
-        phrase_matrix = sparse.csr_matrix(
-            (p_vals, (p_rows, rank[np.asarray(p_cols, dtype=np.int64)] if p_cols else [])),
-            shape=(n_phrases, n_words),
-        )
-        tree_matrix = sparse.csr_matrix((vals, (rows, cols)), shape=(n, n_phrases))
-        vectors = np.asarray(tree_matrix @ (phrase_matrix @ word_matrix), dtype=np.float32)
-        if vectors.shape != (n, wv.dim):
-            vectors = np.zeros((n, wv.dim), dtype=np.float32)
+        n = len(trees)
+        phrase_vecs, phrase_oov, phrase_known = phrase_vectors(wv, list(phrase_ids))
+        tree_matrix = sparse.csr_matrix((vals, (rows, cols)), shape=(n, len(phrase_ids)))
+        vectors = np.asarray(tree_matrix @ phrase_vecs, dtype=np.float32).reshape(n, wv.dim)
 
         oov: list[tuple[str, ...]] = []
         empty: list[bool] = []
@@ -226,19 +240,12 @@ class WordMethod:
 
         from taskkb.text import split_identifier
 
-        return np.vstack([self.phrase_vector(split_identifier(t)) for t in texts]).astype(
-            np.float32
-        )
+        phrases = [tuple(split_identifier(t)) for t in texts]
+        return phrase_vectors(self._wv(), phrases)[0].astype(np.float32)
 
     def phrase_vector(self, words: Sequence[str]):
         """Eq. (1) for one phrase: the mean of its known words' vectors (zeros if none)."""
-        import numpy as np
-
-        wv = self._wv()
-        known = [i for i in wv.indices(list(words)) if i is not None]
-        if not known:
-            return np.zeros(wv.dim, dtype=np.float64)
-        return np.asarray(wv.vectors[known], dtype=np.float64).mean(axis=0)
+        return phrase_vectors(self._wv(), [tuple(words)])[0][0]
 
 
 __all__ = [
@@ -249,4 +256,5 @@ __all__ = [
     "is_word_leaf",
     "leaf_terms",
     "path_weight",
+    "phrase_vectors",
 ]
