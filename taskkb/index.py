@@ -73,7 +73,7 @@ class VectorIndex:
     """A FAISS index over unit vectors with database ids, plus each id's original norm."""
 
     def __init__(
-        self, dim: int, kind: IndexKind = "flat", hnsw_m: int = 32, ef_search: int = 64
+        self, dim: int, kind: IndexKind = "flat", hnsw_m: int = 32, ef_search: int = 128
     ) -> None:
         import faiss
 
