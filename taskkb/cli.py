@@ -115,7 +115,7 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
 @click.option("--method", type=click.Choice(["word", "sentence", "typed", "all"]),
               default="word",
               show_default=True, help="Which embeddings to compute and index.")
-@click.option("--batch-size", type=click.IntRange(min=1), default=200, show_default=True,
+@click.option("--batch-size", type=click.IntRange(min=1), default=1000, show_default=True,
               help="Files per transaction (each batch is all or nothing).")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.pass_context

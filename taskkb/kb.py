@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 
 Measure = Literal["angular", "magnitude"]
 MANIFEST_NAME = "manifest.json"
-DEFAULT_BATCH = 200
+DEFAULT_BATCH = 1000
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
 RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16

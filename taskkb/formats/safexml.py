@@ -73,7 +73,11 @@ def read_bounded(path: str | os.PathLike[str], limits: FormatLimits = DEFAULT_LI
         )
     try:
         with open(path, "rb") as fh:
-            data = fh.read(limits.max_bytes + 1)
+            # Ask for what the file holds (not the limit: a 16 MiB buffer per small file is
+            # what made reads slow); a file that grew meanwhile is read on up to the limit.
+            data = fh.read(st.st_size + 1)
+            if len(data) > st.st_size:
+                data += fh.read(max(0, limits.max_bytes + 1 - len(data)))
     except OSError as exc:
         raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
     if len(data) > limits.max_bytes:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
@@ -167,6 +167,7 @@ class WordMethod:
     rule: TextRule = DEFAULT_RULE
     model: str | None = None
     name: str = "word"
+    _identity: ModelIdentity | None = field(default=None, init=False, repr=False)
 
     def _wv(self) -> WordVectors:
         if self.vectors is None:
@@ -181,9 +182,11 @@ class WordMethod:
         a query by stored id needs no word vectors)."""
         if self.vectors is not None:
             return self.vectors.identity
-        from taskkb.encoders.words import word_model_identity
+        if self._identity is None:
+            from taskkb.encoders.words import word_model_identity
 
-        return word_model_identity(self.model)
+            self._identity = word_model_identity(self.model)
+        return self._identity
 
     @property
     def dim(self) -> int:
