@@ -37,22 +37,43 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+
+def code_state() -> str:
+    """The checkout's commit, and whether taskkb/ has uncommitted changes (what was measured)."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taskkb"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "not a git checkout"
+    return f"commit {head}" + (" + uncommitted changes in taskkb/" if dirty else "")
+
 TARGET_ID_S = 0.5
 TARGET_FILE_S = 2.0
 
 
 def taskkb_exe() -> str:
+    """The console script itself (not a pyenv shim: a Python file, for -X importtime)."""
+    beside = Path(sys.executable).with_name("taskkb")
+    if beside.exists():
+        return str(beside)
     exe = shutil.which("taskkb")
     if exe is None:
         raise SystemExit("taskkb is not on PATH: pip install -e . first")
     return exe
 
 
+# The checkout first on the path: the commands run this code even if another engineer's test
+# has just installed a wheel of an older state into site-packages.
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
 def wall(cmd: Sequence[str], runs: int) -> tuple[float, list[float], str]:
     """Warm-up run, then ``runs`` timed runs; (first-run seconds, run seconds, last stdout)."""
     def once() -> tuple[float, str]:
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=ENV)
         took = time.perf_counter() - t0
         if proc.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed: {proc.stderr.strip()[-400:]}")
@@ -67,10 +88,15 @@ def wall(cmd: Sequence[str], runs: int) -> tuple[float, list[float], str]:
 
 
 def importtime(cmd: Sequence[str], top: int = 12) -> list[tuple[str, float, float]]:
-    """(package, cumulative ms, self ms) of the top-level imports of a command."""
+    """(package, cumulative ms, self ms) per package of a command's imports.
+
+    A package's cumulative time is counted where it is entered from another package (or
+    from the top), so ``sqlalchemy`` is listed on its own although ``taskkb.store`` imports
+    it; the rows overlap (``taskkb`` includes the ``sqlalchemy`` it imports) and do not add up.
+    """
     proc = subprocess.run([sys.executable, "-X", "importtime", *cmd], capture_output=True,
-                          text=True, check=False)
-    agg: dict[str, list[float]] = {}
+                          text=True, check=False, env=ENV)
+    entries: list[tuple[int, str, float, float]] = []  # (depth, module, self ms, cum ms)
     for line in proc.stderr.splitlines():
         if not line.startswith("import time:") or "|" not in line:
             continue
@@ -79,19 +105,27 @@ def importtime(cmd: Sequence[str], top: int = 12) -> list[tuple[str, float, floa
             self_us, cum_us = int(parts[0]), int(parts[1])
         except ValueError:
             continue
-        name = parts[2]
-        if name.startswith("  "):  # a nested import: counted in its top-level one
-            continue
-        pkg = name.strip().split(".")[0]
+        name = parts[2][1:]  # one space of separator, then two per level of nesting
+        depth = (len(name) - len(name.lstrip(" "))) // 2
+        entries.append((depth, name.strip(), self_us / 1e3, cum_us / 1e3))
+    agg: dict[str, list[float]] = {}
+    ancestors: dict[int, str] = {}
+    for depth, module, self_ms, cum_ms in reversed(entries):  # parents before children
+        ancestors[depth] = module
+        pkg = module.split(".")[0]
+        parent = ancestors.get(depth - 1, "").split(".")[0] if depth else None
         a = agg.setdefault(pkg, [0.0, 0.0])
-        a[0] += cum_us / 1e3
-        a[1] += self_us / 1e3
+        a[1] += self_ms
+        if pkg != parent:
+            a[0] += cum_ms
     rows = sorted(((k, v[0], v[1]) for k, v in agg.items()), key=lambda r: -r[1])
     return rows[:top]
 
 
 STEPS: tuple[tuple[str, str, str], ...] = (
     ("taskkb.cli main (everything after the interpreter's start)", "taskkb/cli.py", "main"),
+    ("quick.similar_by_id (SQLite read-only path, no SQLAlchemy)", "taskkb/quick.py",
+     "similar_by_id"),
     ("KnowledgeBase.__init__ (open the store, schema check)", "taskkb/kb.py", "__init__"),
     ("load_word_vectors (GloVe: memmap + vocabulary)", "taskkb/encoders/words.py",
      "load_word_vectors"),
@@ -113,7 +147,7 @@ def profile(cmd: Sequence[str], workdir: Path) -> tuple[float, list[tuple[str, f
     """cProfile of a command: total and inclusive seconds of the steps."""
     out = workdir / f"cli-{time.monotonic_ns()}.prof"
     subprocess.run([sys.executable, "-m", "cProfile", "-o", str(out), *cmd],
-                   capture_output=True, text=True, check=True)
+                   capture_output=True, text=True, check=True, env=ENV)
     stats = pstats.Stats(str(out))
     raw = stats.stats  # type: ignore[attr-defined]
     total = stats.total_tt  # type: ignore[attr-defined]
@@ -155,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pass
             db = work / "kb.sqlite"
             subprocess.run([exe, "--db", str(db), "ingest", str(trees), "--json"], check=True,
-                           capture_output=True)
+                           capture_output=True, env=ENV)
         else:
             db = args.db
             trees = args.trees
@@ -171,7 +205,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         n_tasks, max_id = con.execute("SELECT count(*), max(id) FROM tasks").fetchone()
         con.close()
         print(f"# CLI benchmark: knowledge base {db} with {n_tasks:,} tasks\n")
-        print(f"python {platform.python_version()}, load {os.getloadavg()[0]:.2f} on "
+        print(f"python {platform.python_version()}, {code_state()}, load "
+              f"{os.getloadavg()[0]:.2f} on "
               f"{os.cpu_count()} cores, {args.runs} runs after one warm-up run\n")
 
         query_id = str(max(1, max_id // 2))
@@ -185,6 +220,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             ("taskkb similar STORED_FILE.xml", [*base, str(stored_file)], TARGET_FILE_S),
             ("taskkb similar NEW_FILE.xml", [*base, str(new_file)], TARGET_FILE_S),
         ]
+        on_path = shutil.which("taskkb")
+        if on_path and Path(on_path).resolve() != Path(exe).resolve():
+            cases.insert(3, (f"taskkb similar --id {query_id}, via {on_path} (PATH)",
+                             [on_path, *base[1:], "--id", query_id], TARGET_ID_S))
         rows = []
         for label, cmd, target in cases:
             first, times, _ = wall(cmd, args.runs)
@@ -201,12 +240,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             for label, cmd in (("similar --id", [*base, "--id", query_id]),
                                ("similar NEW_FILE.xml", [*base, str(new_file)])):
                 print(f"\n## where the time of `taskkb {label}` goes\n")
-                print("python -X importtime, top-level packages (cumulative):\n")
+                print("python -X importtime, by package (cumulative where entered: rows "
+                      "overlap):\n")
                 imports = importtime(cmd)
                 print(md_table(["package", "cumulative ms", "self ms"],
                                [[p, f"{c:.0f}", f"{s:.0f}"] for p, c, s in imports]))
-                print(f"\nall top-level imports: {sum(c for _, c, _ in imports):,.0f} ms "
-                      "(the top 12 packages)")
+                print(f"\nall imports (sum of self times): {sum(x for _, _, x in imports):,.0f}"
+                      " ms")
                 total, steps = profile(cmd, work)
                 print(f"\ncProfile ({total:.2f} s of profiled Python, imports included):\n")
                 print(md_table(["step (inclusive)", "ms"], [[lbl, ms(t)] for lbl, t in steps]))

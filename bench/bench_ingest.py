@@ -19,9 +19,13 @@ What is timed, on the same files (warm page cache: each file is read once before
   word method: files to committed rows and a saved index; the store's open (schema
   migration of the new file) and the word-vector load are timed apart;
 * ``cli`` (``--cli``): ``taskkb --db NEW ingest FILES... --json`` as a subprocess;
-* ``--profile N``: cProfile of an ``ingest`` of the first N files, self time grouped by
-  stage (C functions charged to the stage of their caller), and the inclusive time of the
+* ``--profile N``: cProfile of an ``ingest`` of the first N files (read in this process,
+  ``workers=1`` where the knowledge base has worker processes), self time grouped by stage
+  (C functions charged to the stage of their caller), and the inclusive time of the
   pipeline's steps.
+
+``--batch-size 200,1000`` and ``--workers default,1`` time each combination (``--workers``
+only where ``KnowledgeBase`` takes it).
 
 Prints markdown tables.
 """
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import inspect
 import os
 import platform
 import pstats
@@ -47,12 +52,37 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 
+def code_state() -> str:
+    """The checkout's commit, and whether taskkb/ has uncommitted changes (what was measured)."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taskkb"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "not a git checkout"
+    return f"commit {head}" + (" + uncommitted changes in taskkb/" if dirty else "")
+
+
 def tree_files(directory: Path, n: int | None) -> list[Path]:
     """The first ``n`` tree files of a directory, in the order ``taskkb ingest`` reads them."""
     from taskkb.sources import expand
 
     files = [s.path for s in expand([str(directory)]) if s.path is not None]
     return files[:n] if n is not None else files
+
+
+def compact_inputs(files: Sequence[Path]) -> list[str]:
+    """The files as ``ingest`` inputs: a directory when all its tree files are in, else the
+    files themselves (a long list of files costs ``ingest`` a manifest look-up each)."""
+    by_dir: dict[Path, list[Path]] = defaultdict(list)
+    for f in files:
+        by_dir[f.parent].append(f)
+    out: list[str] = []
+    for d, fs in by_dir.items():
+        whole = {p for p in d.iterdir() if p.suffix.lower() in (".xml", ".json")}
+        out.extend([str(d)] if whole == set(fs) else [str(f) for f in fs])
+    return out
 
 
 def load_avg() -> str:
@@ -93,18 +123,23 @@ def time_read_file(files: Sequence[Path]) -> tuple[float, int, int]:
 
 
 def time_ingest(files: Sequence[Path], workdir: Path, batch_size: int,
-                profile: cProfile.Profile | None = None) -> dict[str, float]:
-    """A fresh knowledge base, then ``ingest`` of the files; the phases' seconds and counts."""
+                profile: cProfile.Profile | None = None,
+                directory: Path | None = None, workers: int | None = None) -> dict[str, float]:
+    """A fresh knowledge base, then ``ingest`` of the files (of ``directory``, given as one
+    input, when every file of it is used); the phases' seconds and counts."""
     from taskkb.kb import KnowledgeBase
 
     db = workdir / f"ingest-{batch_size}-{len(files)}-{time.monotonic_ns()}.sqlite"
+    kwargs = {}
+    if workers is not None and "workers" in inspect.signature(KnowledgeBase).parameters:
+        kwargs["workers"] = workers  # read+parse worker processes (newer code only)
     t0 = time.perf_counter()
-    kb = KnowledgeBase(db)
+    kb = KnowledgeBase(db, **kwargs)
     t_open = time.perf_counter() - t0
     t0 = time.perf_counter()
     kb.method("word").identity  # noqa: B018 - loads the word vectors (timed apart)
     t_model = time.perf_counter() - t0
-    names = [str(f) for f in files]
+    names = [str(directory)] if directory is not None else compact_inputs(files)
     if profile is not None:
         profile.enable()
     t0 = time.perf_counter()
@@ -120,7 +155,7 @@ def time_ingest(files: Sequence[Path], workdir: Path, batch_size: int,
         "index_saved": bool(index_files),
         "db_mb": (db.stat().st_size + sum(p.stat().st_size for p in db.parent.glob(
             db.name + "-wal"))) / 1e6,
-        "db": str(db),
+        "db": str(db), "workers": getattr(kb, "workers", None),
     }
     kb.close()
     return out
@@ -130,17 +165,22 @@ def time_cli(files: Sequence[Path], directory: Path | None, workdir: Path,
              batch_size: int) -> tuple[float, str]:
     """``taskkb ingest`` as a subprocess (the directory when every file of it is used)."""
     db = workdir / f"cli-{time.monotonic_ns()}.sqlite"
-    exe = shutil.which("taskkb") or "taskkb"
+    exe = str(Path(sys.executable).with_name("taskkb"))
+    if not Path(exe).exists():
+        exe = shutil.which("taskkb") or "taskkb"
     if directory is not None:
         args = [exe, "--db", str(db), "ingest", str(directory)]
     else:
         args = [exe, "--db", str(db), "ingest", *map(str, files)]
     args += ["--method", "word", "--batch-size", str(batch_size), "--json"]
+    # The checkout first on the path: the command runs this code even if another engineer's
+    # test has just installed a wheel of an older state into site-packages.
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t0 = time.perf_counter()
-    proc = subprocess.run(args, capture_output=True, text=True, check=False)
+    proc = subprocess.run(args, capture_output=True, text=True, check=False, env=env)
     took = time.perf_counter() - t0
     if proc.returncode != 0:
-        raise SystemExit(f"taskkb ingest failed: {proc.stderr.strip()[-500:]}")
+        raise RuntimeError(proc.stderr.strip()[-500:])
     shown = " ".join(args[:4]) + (" ..." if directory is None else "") + " " + " ".join(args[-5:])
     return took, shown
 
@@ -244,12 +284,13 @@ def _short(func: tuple) -> str:
 
 
 STEPS: tuple[tuple[str, str, str], ...] = (
-    ("KnowledgeBase._read (bounded read + read_text)", "taskkb/kb.py", "_read"),
+    ("KnowledgeBase._read / _read_source (bounded read + read_text)", "taskkb/kb.py",
+     "_read|_read_source"),
     ("  safexml.parse_xml (lxml parse + checks)", "taskkb/formats/safexml.py", "parse_xml"),
     ("KnowledgeBase._resolve (sub-trees)", "taskkb/kb.py", "_resolve"),
     ("TaskRecord.from_tree (canonical JSON + hash)", "taskkb/store.py", "from_tree"),
     ("Transaction.add_tasks (dedup plan + INSERT)", "taskkb/store.py", "add_tasks"),
-    ("Transaction.prune_source", "taskkb/store.py", "prune_source"),
+    ("Transaction.prune_source(s)", "taskkb/store.py", "prune_source|prune_sources"),
     ("WordMethod.embed", "taskkb/methods/word.py", "embed"),
     ("Transaction.put_vectors", "taskkb/store.py", "put_vectors"),
     ("Transaction.set_refs_many", "taskkb/store.py", "set_refs_many"),
@@ -268,7 +309,7 @@ def step_times(stats: pstats.Stats) -> list[tuple[str, float, int]]:
         ct = 0.0
         calls = 0
         for (fname, _line, name), (_cc, nc, _tt, cum, _callers) in raw.items():
-            if name == func and fname.replace("\\", "/").endswith(file_end):
+            if name in func.split("|") and fname.replace("\\", "/").endswith(file_end):
                 ct += cum
                 calls += nc
         out.append((label, ct, calls))
@@ -303,8 +344,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--n", type=int, help="number of trees/files (default: all; 1000 generated)")
     ap.add_argument("--batch-size", default="200", help="files per transaction; a list a,b,c "
                     "runs each")
+    ap.add_argument("--workers", default="default", help="read+parse worker processes of "
+                    "KnowledgeBase (where supported): a list such as default,1")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
-                    help="profile an ingest of the first N files (0: no profile)")
+                    help="profile an ingest of the first N files, read in this process "
+                    "(workers=1) so the profiler sees it (0: no profile)")
     ap.add_argument("--cli", action="store_true", help="also time 'taskkb ingest'")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each parse timing")
     ap.add_argument("--workdir", type=Path, help="where the databases go (default: a temp dir)")
@@ -331,38 +375,54 @@ def main(argv: Sequence[str] | None = None) -> int:
             f.read_bytes()
         print(f"# ingest benchmark: {n_files} files ({total_bytes / 1e6:.1f} MB) from "
               f"{directory}\n")
-        print(f"python {platform.python_version()}, load before: {load_avg()}\n")
+        print(f"python {platform.python_version()}, {code_state()}, load before: "
+              f"{load_avg()}\n")
+
+        print(md_table(["what", "files", "trees", "seconds", "trees/s", "notes"], []),
+              flush=True)
+
+        def row(*cells: object) -> None:
+            print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
 
         (t_lxml, trees_lxml), lxml_runs = best_of(args.repeat, lambda: time_lxml(files))
+        row("lxml.etree.fromstring (raw parser, reference)", n_files, trees_lxml,
+            f"{t_lxml:.2f}", f"{trees_lxml / t_lxml:,.0f}",
+            "runs " + " / ".join(f"{x:.2f}" for x in lxml_runs))
         (t_read, trees, nodes), read_runs = best_of(args.repeat, lambda: time_read_file(files))
-        rows = [
-            ["lxml.etree.fromstring (raw parser, reference)", n_files, trees_lxml,
-             f"{t_lxml:.2f}", f"{trees_lxml / t_lxml:,.0f}", " / ".join(f"{x:.2f}" for x in
-                                                                   lxml_runs)],
-            ["taskkb.formats.read_file (parse-only floor)", n_files, trees, f"{t_read:.2f}",
-             f"{trees / t_read:,.0f}", " / ".join(f"{x:.2f}" for x in read_runs)],
-        ]
+        row("taskkb.formats.read_file (parse-only floor)", n_files, trees, f"{t_read:.2f}",
+            f"{trees / t_read:,.0f}", "runs " + " / ".join(f"{x:.2f}" for x in read_runs))
         results = []
-        for bs in [int(x) for x in args.batch_size.split(",")]:
-            r = time_ingest(files, work, bs)
+        for bs, w in [(int(b), None if w == "default" else int(w))
+                      for b in args.batch_size.split(",") for w in args.workers.split(",")]:
+            r = time_ingest(files, work, bs, directory=whole_dir, workers=w)
             results.append((bs, r))
-            rows.append([f"KnowledgeBase.ingest, word, batch {bs} (end-to-end)", n_files,
-                         r["stored"], f"{r['ingest']:.2f}", f"{r['stored'] / r['ingest']:,.0f}",
-                         f"open {r['open']:.2f} s, vectors {r['model']:.2f} s"])
+            inputs = [str(whole_dir)] if whole_dir is not None else compact_inputs(files)
+            given = ("the directory" if whole_dir is not None else
+                     f"{len(inputs)} directories" if len(inputs) < len(files) else
+                     "a list of files")
+            procs = "" if r["workers"] is None else f", workers {r['workers']}"
+            row(f"KnowledgeBase.ingest({given}), word, batch {bs}{procs}",
+                n_files, r["stored"],
+                f"{r['ingest']:.2f}", f"{r['stored'] / r['ingest']:,.0f}",
+                f"store open {r['open']:.2f} s and word vectors {r['model']:.2f} s before")
         cli_cmd = None
         if args.cli:
             bs = results[0][0]
-            t_cli, cli_cmd = time_cli(files, whole_dir, work, bs)
-            rows.append([f"taskkb ingest --batch-size {bs} (process, end-to-end)", n_files,
-                         trees, f"{t_cli:.2f}", f"{trees / t_cli:,.0f}", "incl. start-up"])
-        print(md_table(["what", "files", "trees", "seconds", "trees/s", "notes"], rows))
+            try:
+                t_cli, cli_cmd = time_cli(files, whole_dir, work, bs)
+                row(f"taskkb ingest --batch-size {bs} (process, end-to-end)", n_files, trees,
+                    f"{t_cli:.2f}", f"{trees / t_cli:,.0f}", "process start included")
+            except RuntimeError as exc:
+                print(f"taskkb ingest failed: {exc}", flush=True)
         print(f"\nnodes per tree (first 2000 files): {nodes / min(2000, n_files):.1f}; "
               f"load after: {load_avg()}")
         for bs, r in results:
             ok = r["rows"] == r["stored"] == r["indexed"] == trees and r["index_saved"]
-            print(f"batch {bs}: rows {r['rows']}, indexed {r['indexed']}, rejected "
-                  f"{r['rejected']}, index saved {r['index_saved']}, database "
-                  f"{r['db_mb']:.0f} MB: {'consistent' if ok else 'INCONSISTENT'}")
+            procs = "" if r["workers"] is None else f", workers {r['workers']}"
+            print(f"batch {bs}{procs}: rows {r['rows']}, indexed "
+                  f"{r['indexed']}, rejected {r['rejected']}, index saved "
+                  f"{r['index_saved']}, database {r['db_mb']:.0f} MB: "
+                  f"{'consistent' if ok else 'INCONSISTENT'}")
         best = max(results, key=lambda x: x[1]["stored"] / x[1]["ingest"])[1]
         rate = best["stored"] / best["ingest"]
         print(f"\nend-to-end {rate:,.0f} trees/s = {rate / (trees / t_read):.0%} of the "
@@ -378,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.profile:
             sub = files[: args.profile]
             prof = cProfile.Profile()
-            r = time_ingest(sub, work, results[0][0], profile=prof)
+            r = time_ingest(sub, work, results[0][0], profile=prof, workers=1)
             stats = pstats.Stats(prof)
             grouped, total, tops = group_profile(stats)
             print(f"\n## profile: ingest of {len(sub)} files, batch {results[0][0]} "

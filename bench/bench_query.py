@@ -20,7 +20,9 @@ Two kinds of vectors:
   and the only kind at 1M.
 
 Every search is one query at a time through :class:`taskkb.index.VectorIndex` (normalising,
-FAISS search, exclusion, result objects), timed with ``time.perf_counter``. Exact ground
+FAISS search, exclusion, result objects), timed with ``time.perf_counter``, once per FAISS
+OpenMP thread count of ``--threads`` (when ``VectorIndex.search`` sets the count itself, as
+it does since commit ebea6e1, only the first value is run). Exact ground
 truth is the flat index; recall@10 counts an approximate hit as right when its cosine is at
 least the 10th exact cosine (minus 1e-6), so ties among equal vectors are not counted as
 misses. HNSW parameters are given as ``M:efConstruction``; efConstruction is set on the FAISS
@@ -32,7 +34,7 @@ store before each query, then the store lookup of the result rows) and
 (the HNSW one is built by the knowledge base and saved beside the database).
 
 Memory: ``VmRSS`` of this process (``/proc/self/status``) before and after each index is
-built, and ``VmHWM``, its peak. Quick check: ``python bench/bench_query.py --sizes 10000
+built, and ``VmHWM``, its peak. Quick check: ``python bench/bench_query.py --n 1000
 --queries 200``.
 """
 
@@ -42,6 +44,7 @@ import argparse
 import gc
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -52,6 +55,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+
+
+def code_state() -> str:
+    """The checkout's commit, and whether taskkb/ has uncommitted changes (what was measured)."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taskkb"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "not a git checkout"
+    return f"commit {head}" + (" + uncommitted changes in taskkb/" if dirty else "")
 
 K = 10
 DECAY = 5.0
@@ -154,6 +169,23 @@ def build(kind: str, vectors: np.ndarray, ids: np.ndarray, m: int = 32, ef_c: in
     for start in range(0, len(ids), 10_000):
         index.add(ids[start : start + 10_000], vectors[start : start + 10_000])
     return index, time.perf_counter() - t0
+
+
+def pins_threads() -> bool:
+    """True when ``VectorIndex.search`` sets FAISS's OpenMP thread count itself."""
+    import faiss
+
+    from taskkb.index import VectorIndex
+
+    index = VectorIndex(4, "flat")
+    index.add(np.arange(1, 3), np.eye(2, 4, dtype=np.float32))
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(2)
+    try:
+        index.search(np.ones(4, dtype=np.float32), 1)
+        return faiss.omp_get_max_threads() != 2
+    finally:
+        faiss.omp_set_num_threads(before)
 
 
 def time_queries(index, queries: np.ndarray, exclude: Sequence[int] | None) -> tuple[list, list]:
@@ -300,6 +332,7 @@ def bench_kb(db: Path, n_queries: int, ef: int, threads: Sequence[int]) -> list:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="10000,100000,1000000")
+    ap.add_argument("--n", type=int, help="one size only (a quick check: --n 1000)")
     ap.add_argument("--queries", type=int, default=1000)
     ap.add_argument("--db", type=Path, help="a knowledge base of ingested generated trees")
     ap.add_argument("--hnsw", default="32:64,32:128", help="HNSW M:efConstruction list")
@@ -313,13 +346,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import faiss
 
-    sizes = [int(x) for x in args.sizes.split(",")]
+    sizes = [args.n] if args.n else [int(x) for x in args.sizes.split(",")]
     hnsw = [tuple(int(y) for y in x.split(":")) for x in args.hnsw.split(",") if x]
     efs = [int(x) for x in args.ef.split(",")]
     kinds = args.kinds.split(",")
     threads = [int(x) for x in args.threads.split(",")]
+    if pins_threads():
+        print("note: VectorIndex.search sets FAISS's thread count itself (one thread for a "
+              "few queries), so --threads has no effect: only the first value is run\n")
+        threads = threads[:1]
     print(f"# query benchmark (k={K}, one query at a time)\n")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, faiss "
+    print(f"python {platform.python_version()}, {code_state()}, numpy {np.__version__}, faiss "
           f"{faiss.__version__}, FAISS threads {faiss.omp_get_max_threads()}, load "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores\n")
     rows: list = []
