@@ -37,17 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-
-def code_state() -> str:
-    """The checkout's commit, and whether taskkb/ has uncommitted changes (what was measured)."""
-    try:
-        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taskkb"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "not a git checkout"
-    return f"commit {head}" + (" + uncommitted changes in taskkb/" if dirty else "")
+from benchutil import code_state  # noqa: E402
 
 TARGET_ID_S = 0.5
 TARGET_FILE_S = 2.0

@@ -44,7 +44,6 @@ import argparse
 import gc
 import os
 import platform
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -56,17 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-
-def code_state() -> str:
-    """The checkout's commit, and whether taskkb/ has uncommitted changes (what was measured)."""
-    try:
-        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taskkb"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "not a git checkout"
-    return f"commit {head}" + (" + uncommitted changes in taskkb/" if dirty else "")
+from benchutil import code_state  # noqa: E402
 
 K = 10
 DECAY = 5.0
