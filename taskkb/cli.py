@@ -539,7 +539,7 @@ def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
               show_default=True, help="Where the figures and the results table go.")
 @click.option("--docs", "docs_path", type=click.Path(dir_okay=False),
               help="Where the comparison with the paper goes (default: docs/results.md when "
-                   "run in a checkout, which has docs/).")
+                   "run in a taskkb checkout).")
 @click.option("--corpus", "corpus_dir", type=click.Path(file_okay=False, exists=True),
               help="The paper-style corpus (default: the bundled corpus/).")
 @click.option("--corpora", "corpora_dir", type=click.Path(file_okay=False, exists=True),
@@ -561,8 +561,8 @@ def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
     """
     from taskkb.experiments.paper import run_reproduction
 
-    docs = Path(docs_path) if docs_path else (
-        Path("docs/results.md") if Path("docs").is_dir() else None)
+    in_checkout = Path("docs").is_dir() and Path("corpus", "manifest.json").is_file()
+    docs = Path(docs_path) if docs_path else (Path("docs/results.md") if in_checkout else None)
     run_reproduction(Path(out_dir), quick=quick, seed=seed, docs_path=docs,
                      corpus_dir=Path(corpus_dir) if corpus_dir else None)
     if corpora_dir:
