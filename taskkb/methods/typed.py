@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 
 from taskkb.catalog import canonical_id
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
-from taskkb.methods.word import DEFAULT_DECAY, phrase_vectors
+from taskkb.methods.word import DEFAULT_DECAY, phrase_vectors, tree_oov
 from taskkb.methods.word import path_weight as word_path_weight
 from taskkb.text import DEFAULT_RULE, TextRule, split_identifier
 from taskkb.tree import Kind, Node, Path, parse_path
@@ -410,12 +410,7 @@ class TypedMethod:
             vectors[:, :d] = tree_matrix @ plain
             vectors[:, d:] = self.strength * (tree_matrix @ structure)
 
-        oov: list[tuple[str, ...]] = []
-        empty: list[bool] = []
-        for seen in tree_phrases:
-            missing = {w for pid in seen for w in phrase_oov[pid]}
-            oov.append(tuple(sorted(missing)))
-            empty.append(not any(phrase_known[pid] for pid in seen))
+        oov, empty = tree_oov(tree_phrases, phrase_oov, phrase_known)
         return EmbeddingBatch(self.name, self.identity, vectors, oov, empty,
                               [() for _ in trees])
 

@@ -134,6 +134,21 @@ def phrase_vectors(
     return vectors.reshape(len(phrases), wv.dim), oov, known_any
 
 
+def tree_oov(
+    tree_phrases: Sequence[set[int]],
+    phrase_oov: Sequence[tuple[str, ...]],
+    phrase_known: Sequence[bool],
+) -> tuple[list[tuple[str, ...]], list[bool]]:
+    """Per tree, from its phrases: the unknown words (sorted, unique) and whether no word of
+    it was known at all."""
+    oov: list[tuple[str, ...]] = []
+    empty: list[bool] = []
+    for seen in tree_phrases:
+        oov.append(tuple(sorted({w for pid in seen for w in phrase_oov[pid]})))
+        empty.append(not any(phrase_known[pid] for pid in seen))
+    return oov, empty
+
+
 def path_weight(tree: TreeLike, path: str | Path, decay: float = DEFAULT_DECAY) -> float:
     """The factor by which the sub-tree at ``path`` enters the tree's vector.
 
@@ -219,12 +234,7 @@ class WordMethod:
         tree_matrix = sparse.csr_matrix((vals, (rows, cols)), shape=(n, len(phrase_ids)))
         vectors = np.asarray(tree_matrix @ phrase_vecs, dtype=np.float32).reshape(n, wv.dim)
 
-        oov: list[tuple[str, ...]] = []
-        empty: list[bool] = []
-        for seen in tree_phrases:
-            missing = {w for pid in seen for w in phrase_oov[pid]}
-            oov.append(tuple(sorted(missing)))
-            empty.append(not any(phrase_known[pid] for pid in seen))
+        oov, empty = tree_oov(tree_phrases, phrase_oov, phrase_known)
         return EmbeddingBatch(self.name, wv.identity, vectors, oov, empty, [() for _ in trees])
 
     linear = True  # a tree is a weighted sum of its leaves: transfer arithmetic is exact
@@ -260,4 +270,5 @@ __all__ = [
     "leaf_terms",
     "path_weight",
     "phrase_vectors",
+    "tree_oov",
 ]
