@@ -439,9 +439,13 @@ class _Const(_Sim):
 
 
 class _Sequence(_Sim):
-    """Sequence (and AsyncSequence, and unknown controls)."""
+    """Sequence (and AsyncSequence, and unknown controls); the base of the other two
+    ordered controls, which differ only in the class attributes below."""
 
-    asynch = False
+    asynch = False  # AsyncSequence/AsyncFallback: yield (RUNNING) between children
+    memory = False  # SequenceWithMemory: keep the place on stop and on halt; yield between
+    stop_on = FAILURE  # the child status that ends the node early (and is returned)
+    finish = SUCCESS  # what the node returns once every child has run
     __slots__ = ("idx", "skipped")
 
     def setup(self, outcomes: _OutcomeTable) -> None:
@@ -459,25 +463,29 @@ class _Sequence(_Sim):
             st = yield child
             if st is RUNNING:
                 return RUNNING
-            if st is FAILURE:
-                _reset_children(self)
-                self.idx = 0
-                return FAILURE
+            if st is self.stop_on:
+                if self.memory:
+                    _reset_children(self, self.idx)
+                else:
+                    _reset_children(self)
+                    self.idx = 0
+                return st
             self.idx += 1
             if st is SKIPPED:
                 self.skipped += 1
-            elif self.asynch and prev is IDLE and self.idx < n:
+            elif (self.asynch or self.memory) and prev is IDLE and self.idx < n:
                 return RUNNING  # emitWakeUpSignal(): ticked again at once
         all_skipped = self.skipped == n
         if self.idx == n:
             _reset_children(self)
             self.idx = 0
             self.skipped = 0
-        return SKIPPED if all_skipped else SUCCESS
+        return SKIPPED if all_skipped else self.finish
 
     def halt_local(self) -> None:
-        self.idx = 0
-        self.skipped = 0
+        if not self.memory:  # BT.CPP 4 leaves SequenceWithMemory's current_child_idx_ alone
+            self.idx = 0
+            self.skipped = 0
 
 
 class _AsyncSequence(_Sequence):
@@ -488,69 +496,16 @@ class _AsyncSequence(_Sequence):
 class _SequenceWithMemory(_Sequence):
     """SequenceWithMemory: keeps its place on failure and on halt; yields between children."""
 
+    memory = True
     __slots__ = ()
-
-    def tick(self, ctx: _Ctx) -> Tick:
-        n = len(self.children)
-        if self.status in (IDLE, SKIPPED):
-            self.skipped = 0
-        self.status = RUNNING
-        while self.idx < n:
-            child = self.children[self.idx]
-            prev = child.status
-            st = yield child
-            if st is RUNNING:
-                return RUNNING
-            if st is FAILURE:
-                _reset_children(self, self.idx)
-                return FAILURE
-            self.idx += 1
-            if st is SKIPPED:
-                self.skipped += 1
-            elif prev is IDLE and self.idx < n:
-                return RUNNING
-        all_skipped = self.skipped == n
-        if self.idx == n:
-            _reset_children(self)
-            self.idx = 0
-            self.skipped = 0
-        return SKIPPED if all_skipped else SUCCESS
-
-    def halt_local(self) -> None:
-        pass  # BT.CPP 4 leaves current_child_idx_ alone on halt
 
 
 class _Fallback(_Sequence):
     """Fallback (and AsyncFallback, FallbackStar)."""
 
+    stop_on = SUCCESS
+    finish = FAILURE
     __slots__ = ()
-
-    def tick(self, ctx: _Ctx) -> Tick:
-        n = len(self.children)
-        if self.status in (IDLE, SKIPPED):
-            self.skipped = 0
-        self.status = RUNNING
-        while self.idx < n:
-            child = self.children[self.idx]
-            prev = child.status
-            st = yield child
-            if st is RUNNING:
-                return RUNNING
-            if st is SUCCESS:
-                _reset_children(self)
-                self.idx = 0
-                return SUCCESS
-            self.idx += 1
-            if st is SKIPPED:
-                self.skipped += 1
-            elif self.asynch and prev is IDLE and self.idx < n:
-                return RUNNING
-        all_skipped = self.skipped == n
-        if self.idx == n:
-            _reset_children(self)
-            self.idx = 0
-            self.skipped = 0
-        return SKIPPED if all_skipped else FAILURE
 
 
 class _AsyncFallback(_Fallback):
