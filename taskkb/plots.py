@@ -1,46 +1,74 @@
-"""Pictures of a knowledge base: similarity heat maps and 2-D PCA maps (matplotlib, Agg)."""
+"""Pictures of a knowledge base: similarity heat maps and 2-D PCA maps.
+
+Drawn on ``matplotlib.figure.Figure`` objects with the Agg canvas, never through pyplot, so
+the caller's backend and global state are left alone; the reproduction's figures
+(:mod:`taskkb.experiments.figures`) use the same pieces.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
-def _pyplot():
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def new_figure(width: float, height: float) -> Figure:
+    """A figure on the Agg canvas, made without pyplot (no global matplotlib state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    return plt
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Figure, path: Path, dpi: int) -> Path:
+    """Write a figure as PNG, without the software stamp (same input, same bytes)."""
+    fig.savefig(path, dpi=dpi, metadata={"Software": None})
+    return path
+
+
+def draw_heatmap(ax: Axes, matrix: Any, labels: Sequence[str], title: str, *,
+                 fmt: str = "{:.2f}", fontsize: float = 6, vmin: float = 0.0,
+                 vmax: float = 1.0, rotation: float = 90, annotate: bool = True) -> Any:
+    """A similarity matrix on ``ax``, its values written in the cells; returns the image."""
+    m = np.asarray(matrix)
+    image = ax.imshow(m, vmin=vmin, vmax=vmax, cmap="viridis")
+    ax.set_xticks(range(len(labels)), labels, rotation=rotation, fontsize=7,
+                  ha="center" if rotation == 90 else "right")
+    ax.set_yticks(range(len(labels)), labels, fontsize=7)
+    if annotate:
+        for i in range(m.shape[0]):
+            for j in range(m.shape[1]):
+                color = "black" if m[i, j] > 0.6 * vmax else "white"
+                ax.text(j, i, fmt.format(m[i, j]), ha="center", va="center",
+                        fontsize=fontsize, color=color)
+    ax.set_title(title, fontsize=9)
+    return image
 
 
 def heatmap(matrices: dict[str, np.ndarray], labels: Sequence[str], out: Path,
             title: str = "") -> Path:
-    """One heat map per named matrix, side by side, values written in the cells."""
-    plt = _pyplot()
+    """One heat map per named matrix, side by side (values written when they fit)."""
     n = len(matrices)
     size = max(4.0, 0.5 * len(labels) + 2)
-    fig, axes = plt.subplots(1, n, figsize=(size * n, size), squeeze=False)
-    for ax, (name, matrix) in zip(axes[0], matrices.items(), strict=True):
-        im = ax.imshow(matrix, vmin=min(0.0, float(matrix.min())), vmax=1.0, cmap="viridis")
-        ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=8)
-        ax.set_yticks(range(len(labels)), labels, fontsize=8)
-        ax.set_title(name)
-        if len(labels) <= 16:
-            for i in range(matrix.shape[0]):
-                for j in range(matrix.shape[1]):
-                    ax.text(j, i, f"{matrix[i, j]:.2f}", ha="center", va="center",
-                            fontsize=7, color="w" if matrix[i, j] < 0.6 else "k")
-        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig = new_figure(size * n, size)
+    for k, (name, matrix) in enumerate(matrices.items(), start=1):
+        ax = fig.add_subplot(1, n, k)
+        image = draw_heatmap(ax, matrix, labels, name, fontsize=7,
+                             vmin=min(0.0, float(np.min(matrix))), rotation=60,
+                             annotate=len(labels) <= 16)
+        fig.colorbar(image, ax=ax, fraction=0.046)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, 110)
 
 
 def pca_2d(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,9 +91,9 @@ def pca_2d(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def pca_scatter(vectors: np.ndarray, categories: Sequence[str | None], out: Path,
                 labels: Sequence[str] | None = None, title: str = "") -> Path:
     """The vectors in two dimensions, one colour per category."""
-    plt = _pyplot()
     points, ratio = pca_2d(vectors)
-    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    fig = new_figure(6.5, 5.5)
+    ax = fig.add_subplot(1, 1, 1)
     cats = [c or "(none)" for c in categories]
     for cat in sorted(set(cats)):
         idx = [i for i, c in enumerate(cats) if c == cat]
@@ -79,6 +107,4 @@ def pca_scatter(vectors: np.ndarray, categories: Sequence[str | None], out: Path
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, 110)

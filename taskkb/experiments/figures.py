@@ -9,9 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from taskkb.plots import draw_heatmap, new_figure, save_figure
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
     from taskkb.experiments.paper import Corpus
     from taskkb.tree import Node
@@ -29,47 +30,15 @@ FIG8_LABELS = {
 SUB_COLORS = {"source": "#d62728", "target": "#1f77b4"}
 
 
-def _figure(width: float, height: float) -> Figure:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height))
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, path: Path, dpi: int) -> Path:
-    fig.savefig(path, dpi=dpi, metadata={"Software": None})
-    return path
-
-
 def short_id(tree_id: str) -> str:
     """``w01_butt_weld_plates`` -> ``W01``."""
     head = tree_id.split("_", 1)[0]
     return head.upper() if head[:1] in "wcp" and head[1:].isdigit() else tree_id
 
 
-def _heatmap(ax: Axes, matrix: list[list[float]], labels: list[str], title: str,
-             fmt: str = "{:.2f}", fontsize: float = 6, vmin: float = 0.0,
-             vmax: float = 1.0) -> Any:
-    import numpy as np
-
-    m = np.asarray(matrix)
-    image = ax.imshow(m, vmin=vmin, vmax=vmax, cmap="viridis")
-    ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=7)
-    ax.set_yticks(range(len(labels)), labels, fontsize=7)
-    for i in range(m.shape[0]):
-        for j in range(m.shape[1]):
-            color = "black" if m[i, j] > 0.6 * vmax else "white"
-            ax.text(j, i, fmt.format(m[i, j]), ha="center", va="center", fontsize=fontsize,
-                    color=color)
-    ax.set_title(title, fontsize=9)
-    return image
-
-
 def draw_fig6(res: dict[str, Any], path: Path, dpi: int) -> Path:
     """PCA projections of the 30 train trees, coloured by category."""
-    fig = _figure(11, 5)
+    fig = new_figure(11, 5)
     cats = res["fig6"]["categories"]
     ids = res["fig6"]["trees"]
     for k, name in enumerate(("word", "sentence")):
@@ -90,19 +59,19 @@ def draw_fig6(res: dict[str, Any], path: Path, dpi: int) -> Path:
                      f"{r['loo_centroid_accuracy']:.2f}", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def draw_fig7(res: dict[str, Any], path: Path, dpi: int) -> Path:
     """Angular-similarity matrices (Eq. 4) of 4 trees per category."""
-    fig = _figure(12, 5.8)
+    fig = new_figure(12, 5.8)
     labels = [short_id(t) for t in res["fig7"]["trees"]]
     image = None
     for k, name in enumerate(("word", "sentence")):
         r = res["fig7"][name]
         ax = fig.add_subplot(1, 2, k + 1)
         s = r["shown"]
-        image = _heatmap(ax, r["matrix"], labels,
+        image = draw_heatmap(ax, r["matrix"], labels,
                          f"({'ab'[k]}) {METHOD_TITLES[name]}\nintra > 0.6: "
                          f"{s['intra_above']:.0%}, inter < 0.4: {s['inter_below']:.0%}",
                          fontsize=5.5)
@@ -111,29 +80,29 @@ def draw_fig7(res: dict[str, Any], path: Path, dpi: int) -> Path:
             ax.axvline(edge, color="white", lw=1)
     if image is not None:
         fig.colorbar(image, ax=fig.axes, shrink=0.8, label="Eq. (4) angular similarity")
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def draw_fig8(res: dict[str, Any], path: Path, dpi: int) -> Path:
     """Eq. (4) and Eq. (5) over trees with the same actions in different structures."""
-    fig = _figure(11, 10)
+    fig = new_figure(11, 10)
     labels = [FIG8_LABELS.get(t, t) for t in res["fig8"]["trees"]]
     for row, name in enumerate(("word", "sentence")):
         r = res["fig8"][name]
-        _heatmap(fig.add_subplot(2, 2, 2 * row + 1), r["angular"], labels,
+        draw_heatmap(fig.add_subplot(2, 2, 2 * row + 1), r["angular"], labels,
                  f"{METHOD_TITLES[name]}: Eq. (4) angular\nmin {r['angular_min']:.3f}",
                  fmt="{:.3f}", fontsize=7)
         note = " (all norms 1)" if r["magnitudes_all_one"] else ""
-        _heatmap(fig.add_subplot(2, 2, 2 * row + 2), r["magnitude"], labels,
+        draw_heatmap(fig.add_subplot(2, 2, 2 * row + 2), r["magnitude"], labels,
                  f"{METHOD_TITLES[name]}: Eq. (5) magnitude{note}\nmin {r['magnitude_min']:.3f}",
                  fmt="{:.3f}", fontsize=7)
     fig.tight_layout()
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def draw_fig9(res: dict[str, Any], path: Path, dpi: int) -> Path:
     """The relatedness network, as boxes and arrows."""
-    fig = _figure(5.5, 7)
+    fig = new_figure(5.5, 7)
     ax = fig.add_subplot(1, 1, 1)
     ax.set_xlim(0, 10)
     ax.set_ylim(0, 10)
@@ -166,14 +135,14 @@ def draw_fig9(res: dict[str, Any], path: Path, dpi: int) -> Path:
         ax.annotate("", xy=(5 + (x - 5) * 0.3, 3.45), xytext=(x, 2.85),
                     arrowprops={"arrowstyle": "->"})
     ax.set_title("Fig. 9: relatedness prediction (scikit-learn MLPClassifier, SGD)", fontsize=9)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def draw_table3(res: dict[str, Any], path: Path, dpi: int) -> Path:
     """Test-set confusion matrices of the headline classifiers (raw inputs)."""
     import numpy as np
 
-    fig = _figure(10, 4.6)
+    fig = new_figure(10, 4.6)
     names = ["C-W (1)", "W-P (2)", "C-P (3)", "same (4)"]
     for k, name in enumerate(("word", "sentence")):
         r = res["table3"][name]["raw"]
@@ -191,7 +160,7 @@ def draw_table3(res: dict[str, Any], path: Path, dpi: int) -> Path:
         ax.set_title(f"{METHOD_TITLES[name]}: test accuracy {r['test_accuracy']:.3f}",
                      fontsize=9)
     fig.tight_layout()
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def _tree_layout(root: Node) -> tuple[list[tuple[float, float, Node, tuple[int, ...]]],
@@ -250,7 +219,7 @@ def draw_fig10(res: dict[str, Any], corpus: Corpus, path: Path, dpi: int) -> Pat
 
     r = res["fig10"]
     mark = parse_path(r["path"])
-    fig = _figure(12, 8)
+    fig = new_figure(12, 8)
     grid = fig.add_gridspec(2, 2, height_ratios=[1.2, 1])
     for k, role in enumerate(("source", "target")):
         tree = corpus.trees[corpus.index_of(r["trees"][role])]
@@ -279,7 +248,7 @@ def draw_fig10(res: dict[str, Any], corpus: Corpus, path: Path, dpi: int) -> Pat
                  f"{r['word']['candidates']}", fontsize=9)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3)
     fig.tight_layout()
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def draw_all(res: dict[str, Any], corpus: Corpus, fig_dir: Path, dpi: int = 150) -> dict[str,
