@@ -12,6 +12,7 @@ import json
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
+from json.encoder import encode_basestring as _quote  # type: ignore[attr-defined]
 from typing import Any
 
 CANONICAL_FORMAT = "taskkb-tree/1"
@@ -120,12 +121,13 @@ class Node:
                 raise TreeError(f"decorator {self.id!r} has {len(children)} children, not one")
             if len(children) > 1 and kind is Kind.SUBTREE:
                 raise TreeError(f"sub-tree reference {self.id!r} has more than one child")
-        object.__setattr__(
-            self, "_hash", hash((kind, self.id, self.name, self.ports, children))
-        )
 
     def __hash__(self) -> int:
-        return self._hash
+        h = self._hash
+        if not h:  # computed on first use: most nodes are never hashed
+            h = hash((self.kind, self.id, self.name, self.ports, self.children)) or 1
+            object.__setattr__(self, "_hash", h)
+        return h
 
     @property
     def is_leaf(self) -> bool:
@@ -208,6 +210,56 @@ class Node:
         return cls(kind, node_id, name, ports, tuple(cls.from_dict(c) for c in children))
 
 
+_new_object = object.__new__
+_set_field = object.__setattr__
+
+
+def built_node(
+    kind: Kind,
+    node_id: str,
+    name: str | None,
+    ports: tuple[tuple[str, str], ...],
+    children: tuple[Node, ...],
+) -> Node:
+    """A :class:`Node` from parts a reader has already checked, without the checks.
+
+    The caller guarantees what ``Node()`` would otherwise enforce: ``kind`` is a
+    :class:`Kind`, ``ports`` a tuple of string pairs sorted by key, ``children`` a tuple of
+    nodes that the kind allows. The ingest path builds every node this way.
+    """
+    node = _new_object(Node)
+    _set_field(node, "kind", kind)
+    _set_field(node, "id", node_id)
+    _set_field(node, "name", name)
+    _set_field(node, "ports", ports)
+    _set_field(node, "children", children)
+    _set_field(node, "_hash", 0)
+    return node
+
+
+_KIND_JSON = {k: f',"kind":"{k.value}"' for k in Kind}
+
+
+def _node_json(node: Node) -> str:
+    """``json.dumps(node.to_dict(), sort_keys=True, separators=(",", ":"),
+    ensure_ascii=False)``, written directly (keys in sorted order: children, id, kind, name,
+    ports). Raises TypeError for a field that is not a string, as json would not."""
+    quote = _quote
+    text = '{"id":' + quote(node.id) if not node.children else (
+        '{"children":[' + ",".join([_node_json(c) for c in node.children]) + '],"id":'
+        + quote(node.id)
+    )
+    text += _KIND_JSON[node.kind]
+    if node.name is not None:
+        text += ',"name":' + quote(node.name)
+    ports = node.ports
+    if ports:
+        if len(ports) > 1 and len({k for k, _ in ports}) != len(ports):
+            ports = tuple(sorted(dict(ports).items()))  # as dict() keeps them: last wins
+        text += ',"ports":{' + ",".join([quote(k) + ":" + quote(v) for k, v in ports]) + "}"
+    return text + "}"
+
+
 @dataclass(frozen=True, slots=True)
 class Tree:
     """A behavior tree: one ``<BehaviorTree>`` of a file, by its ID and its top node."""
@@ -232,8 +284,18 @@ class Tree:
         return cls(data["id"], Node.from_dict(data["root"]))
 
     def canonical_json(self) -> str:
-        """Deterministic JSON: sorted keys, no insignificant white space, UTF-8 text."""
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+        """Deterministic JSON: sorted keys, no insignificant white space, UTF-8 text.
+
+        The same text as ``json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
+        ensure_ascii=False)``, written without building the dicts first (a third of the
+        time); a field that is not a string falls back to json itself.
+        """
+        try:
+            return (f'{{"format":"{CANONICAL_FORMAT}","id":{_quote(self.id)},"root":'
+                    f"{_node_json(self.root)}}}")
+        except (TypeError, KeyError, AttributeError):
+            return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
+                              ensure_ascii=False)
 
     @property
     def content_hash(self) -> str:

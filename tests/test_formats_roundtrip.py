@@ -393,3 +393,44 @@ def test_corpus_trees_load_in_btcpp(corpus_trees: list[tuple[Path, Tree]]) -> No
     loaded = sum(n for key, n in outcome.items() if key.startswith("loaded"))
     assert exact >= 200
     assert loaded >= 600
+
+
+def _json_dumps_canonical(tree: Tree) -> str:
+    import json
+
+    return json.dumps(tree.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+
+def _checked_copy(node: Node) -> Node:
+    """The node rebuilt through ``Node()``, which checks and sorts what it is given."""
+    return Node(node.kind, node.id, node.name, dict(node.ports),
+                tuple(_checked_copy(c) for c in node.children))
+
+
+@pytest.mark.shared
+def test_reader_nodes_and_direct_json_agree_with_the_checked_path(
+    corpus_trees: list[tuple[Path, Tree]],
+) -> None:
+    """The reader builds nodes without ``Node()``'s checks and writes canonical JSON without
+    json.dumps: both must give exactly what the checked, generic path gives."""
+    assert len(corpus_trees) > 900
+    for path, tree in corpus_trees:
+        copy = Tree(tree.id, _checked_copy(tree.root))
+        assert copy == tree and hash(copy.root) == hash(tree.root), path
+        assert tree.canonical_json() == _json_dumps_canonical(copy), path
+
+
+@pytest.mark.parametrize("text", ['say "hi"\\', "é\u2028\x01\t\n", "\U0001f916 ü", "</x>&<"])
+def test_direct_json_escapes_like_json(text: str) -> None:
+    leaf = Node(A, text, text, {"b": text, "a": "1"})
+    tree = Tree(text, Node(SEQ, "Sequence", None, {}, (leaf, Node(DEC, "Inverter", None, {},
+                                                                   (leaf,)))))
+    assert tree.canonical_json() == _json_dumps_canonical(tree)
+
+
+def test_direct_json_falls_back_to_json_for_what_it_does_not_write() -> None:
+    # Duplicate port keys collapse as dict() does; a non-string value is json's business.
+    dup = Tree("t", Node(A, "Go", None, (("k", "1"), ("k", "2"))))
+    assert dup.canonical_json() == _json_dumps_canonical(dup)
+    odd = Tree("t", Node(A, "Go", None, (("n", 3),)))  # type: ignore[arg-type]
+    assert odd.canonical_json() == _json_dumps_canonical(odd)

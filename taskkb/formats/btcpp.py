@@ -21,7 +21,7 @@ from taskkb import catalog
 from taskkb.errors import FormatError
 from taskkb.formats import DEFAULT_LIMITS, Document, FormatLimits
 from taskkb.formats.safexml import parse_xml, read_bounded
-from taskkb.tree import Kind, Node, Tree
+from taskkb.tree import Kind, Node, Tree, built_node
 
 # Tags of <TreeNodesModel> entries and of explicit-form nodes, with the kind they give.
 MODEL_TAGS: dict[str, Kind] = {
@@ -340,58 +340,95 @@ def _include(el: etree._Element, f: _File, base_dir: Path | None, state: _State,
     f.includes.append(resolved)
 
 
+_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
+_COMPOSITE_KINDS = frozenset(k for k in Kind if k.is_composite)
+
+
 @dataclass
 class _Builder:
+    """Turns the ``<BehaviorTree>`` elements of one file into nodes, checking each one.
+
+    On the ingest hot path: one pass over each element's attributes, kinds cached per
+    (tag, has children) for the file, and nodes made with :func:`built_node` once checked.
+    """
+
     model: Mapping[str, Kind]
     tree_ids: Container[str]
     source: str
     chain: tuple[str, ...]
     tree_id: str = ""
     has_refs: bool = False  # a SubTree node was built: the trees need linking
+    kinds: dict[tuple[str, bool], Kind] = field(default_factory=dict)
 
     def err(self, reason: str, line: int | None) -> FormatError:
         return _err(reason, self.source, line, self.chain)
 
     def node(self, el: etree._Element) -> Node:
         tag = el.tag
-        line = el.sourceline
-        if tag.startswith("{"):
-            raise self.err(f"namespaced element <{tag}> is not a behavior-tree node", line)
-        if tag in catalog.STRUCTURAL_TAGS:
-            raise self.err(f"<{tag}> cannot appear inside a tree", line)
-        attrs: dict[str, str] = {}
-        for key, value in el.attrib.items():
-            if key.startswith("{"):
-                raise self.err(f"namespaced attribute {key!r} on <{tag}>", line)
-            attrs[key] = value
-        kids = [c for c in el if isinstance(c.tag, str)]
+        kids = [c for c in el if c.tag.__class__ is str]
+        n = len(kids)
+        node_id: str | None = None
+        name: str | None = None
+        ports: list[tuple[str, str]] = []
+        for key, value in el.items():
+            if key == "ID":
+                node_id = value
+            elif key == "name":
+                name = value
+            elif key[0] == "{":
+                raise self.err(f"namespaced attribute {key!r} on <{tag}>", el.sourceline)
+            else:
+                ports.append((key, value))
         if tag in catalog.EXPLICIT_TAGS:
-            node_id = attrs.pop("ID", None)
             if not node_id:
-                raise self.err(f"<{tag}> without an ID attribute", line)
+                raise self.err(f"<{tag}> without an ID attribute", el.sourceline)
             kind = classify_explicit(tag, node_id)
         else:
+            kind = self.kinds.get((tag, n > 0)) or self._classify(el, tag, n > 0)
             node_id = tag
-            attrs.pop("ID", None)
-            kind = classify_compact(node_id, bool(kids), self.model, self.tree_ids)
-            if kind is Kind.SUBTREE and node_id == self.tree_id and node_id not in self.model:
-                kind = Kind.ACTION
-        name = attrs.pop("name", None)
-        n = len(kids)
-        if kind.is_leaf_kind and n:
-            raise self.err(f"{kind.value.lower()} {node_id!r} cannot have children (it has {n})",
-                           line)
-        if kind is Kind.DECORATOR and n != 1:
-            raise self.err(f"decorator {node_id!r} must have exactly one child (it has {n})",
-                           line)
-        if kind is Kind.SUBTREE:
-            if n:
-                raise self.err(f"sub-tree reference {node_id!r} cannot have children", line)
-            self.has_refs = True
-        if kind.is_composite and not n:
-            raise self.err(f"control node {node_id!r} has no children", line)
-        children = tuple(self.node(c) for c in kids)
-        return Node(kind, node_id, name, attrs, children)
+            if kind is Kind.SUBTREE and tag == self.tree_id and tag not in self.model:
+                kind = Kind.ACTION  # <X/> inside the tree X: an action, not recursion
+        if n:
+            if kind in _LEAF_KINDS:
+                raise self.err(
+                    f"{kind.value.lower()} {node_id!r} cannot have children (it has {n})",
+                    el.sourceline,
+                )
+            if kind is Kind.SUBTREE:
+                raise self.err(f"sub-tree reference {node_id!r} cannot have children",
+                               el.sourceline)
+            if n != 1 and kind is Kind.DECORATOR:
+                raise self.err(
+                    f"decorator {node_id!r} must have exactly one child (it has {n})",
+                    el.sourceline,
+                )
+            node = self.node
+            children = tuple([node(c) for c in kids])
+        else:
+            if kind is Kind.DECORATOR:
+                raise self.err(
+                    f"decorator {node_id!r} must have exactly one child (it has 0)",
+                    el.sourceline,
+                )
+            if kind in _COMPOSITE_KINDS:
+                raise self.err(f"control node {node_id!r} has no children", el.sourceline)
+            if kind is Kind.SUBTREE:
+                self.has_refs = True
+            children = ()
+        if len(ports) > 1:
+            ports.sort()
+        return built_node(kind, node_id, name, tuple(ports), children)
+
+    def _classify(self, el: etree._Element, tag: str, has_children: bool) -> Kind:
+        """The kind of a compact-form tag, checked and classified once per file."""
+        if tag[0] == "{":
+            raise self.err(f"namespaced element <{tag}> is not a behavior-tree node",
+                           el.sourceline)
+        if tag in catalog.STRUCTURAL_TAGS:
+            raise self.err(f"<{tag}> cannot appear inside a tree", el.sourceline)
+        kind = classify_compact(tag, has_children, self.model, self.tree_ids)
+        self.kinds[(tag, has_children)] = kind
+        return kind
 
     def tree(self, tree_id: str, line: int | None, el: etree._Element) -> Tree:
         kids = [c for c in el if isinstance(c.tag, str)]
