@@ -20,12 +20,12 @@ What is timed, on the same files (warm page cache: each file is read once before
   migration of the new file) and the word-vector load are timed apart;
 * ``cli`` (``--cli``): ``taskkb --db NEW ingest FILES... --json`` as a subprocess;
 * ``--profile N``: cProfile of an ``ingest`` of the first N files (read in this process,
-  ``workers=1`` where the knowledge base has worker processes), self time grouped by stage
+  ``jobs=1``: no worker processes), self time grouped by stage
   (C functions charged to the stage of their caller), and the inclusive time of the
   pipeline's steps.
 
-``--batch-size 200,1000`` and ``--workers default,1`` time each combination (``--workers``
-only where ``KnowledgeBase`` takes it).
+``--batch-size 200,1000`` and ``--jobs default,1`` time each combination (``--jobs`` only
+where ``KnowledgeBase.ingest`` takes it).
 
 Prints markdown tables.
 """
@@ -58,7 +58,7 @@ def tree_files(directory: Path, n: int | None) -> list[Path]:
     """The first ``n`` tree files of a directory, in the order ``taskkb ingest`` reads them."""
     from taskkb.sources import expand
 
-    files = [s.path for s in expand([str(directory)]) if s.path is not None]
+    files = [Path(s.path) for s in expand([str(directory)]) if s.path is not None]
     return files[:n] if n is not None else files
 
 
@@ -121,10 +121,10 @@ def time_ingest(files: Sequence[Path], workdir: Path, batch_size: int,
 
     db = workdir / f"ingest-{batch_size}-{len(files)}-{time.monotonic_ns()}.sqlite"
     kwargs = {}
-    if workers is not None and "workers" in inspect.signature(KnowledgeBase).parameters:
-        kwargs["workers"] = workers  # read+parse worker processes (newer code only)
+    if workers is not None and "jobs" in inspect.signature(KnowledgeBase.ingest).parameters:
+        kwargs["jobs"] = workers  # processes that read and embed (newer code only)
     t0 = time.perf_counter()
-    kb = KnowledgeBase(db, **kwargs)
+    kb = KnowledgeBase(db)
     t_open = time.perf_counter() - t0
     t0 = time.perf_counter()
     kb.method("word").identity  # noqa: B018 - loads the word vectors (timed apart)
@@ -133,7 +133,7 @@ def time_ingest(files: Sequence[Path], workdir: Path, batch_size: int,
     if profile is not None:
         profile.enable()
     t0 = time.perf_counter()
-    report = kb.ingest(names, methods=("word",), batch_size=batch_size)
+    report = kb.ingest(names, methods=("word",), batch_size=batch_size, **kwargs)
     took = time.perf_counter() - t0
     if profile is not None:
         profile.disable()
@@ -145,7 +145,7 @@ def time_ingest(files: Sequence[Path], workdir: Path, batch_size: int,
         "index_saved": bool(index_files),
         "db_mb": (db.stat().st_size + sum(p.stat().st_size for p in db.parent.glob(
             db.name + "-wal"))) / 1e6,
-        "db": str(db), "workers": getattr(kb, "workers", None),
+        "db": str(db), "workers": kwargs.get("jobs"),
     }
     kb.close()
     return out
@@ -334,8 +334,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--n", type=int, help="number of trees/files (default: all; 1000 generated)")
     ap.add_argument("--batch-size", default="200", help="files per transaction; a list a,b,c "
                     "runs each")
-    ap.add_argument("--workers", default="default", help="read+parse worker processes of "
-                    "KnowledgeBase (where supported): a list such as default,1")
+    ap.add_argument("--jobs", "--workers", dest="workers", default="default",
+                    help="processes that read and embed (ingest's jobs=, where supported): "
+                    "a list such as default,1")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
                     help="profile an ingest of the first N files, read in this process "
                     "(workers=1) so the profiler sees it (0: no profile)")
@@ -390,7 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             given = ("the directory" if whole_dir is not None else
                      f"{len(inputs)} directories" if len(inputs) < len(files) else
                      "a list of files")
-            procs = "" if r["workers"] is None else f", workers {r['workers']}"
+            procs = "" if r["workers"] is None else f", jobs {r['workers']}"
             row(f"KnowledgeBase.ingest({given}), word, batch {bs}{procs}",
                 n_files, r["stored"],
                 f"{r['ingest']:.2f}", f"{r['stored'] / r['ingest']:,.0f}",
@@ -408,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"load after: {load_avg()}")
         for bs, r in results:
             ok = r["rows"] == r["stored"] == r["indexed"] == trees and r["index_saved"]
-            procs = "" if r["workers"] is None else f", workers {r['workers']}"
+            procs = "" if r["workers"] is None else f", jobs {r['workers']}"
             print(f"batch {bs}{procs}: rows {r['rows']}, indexed "
                   f"{r['indexed']}, rejected {r['rejected']}, index saved "
                   f"{r['index_saved']}, database {r['db_mb']:.0f} MB: "

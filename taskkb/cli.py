@@ -117,10 +117,14 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
               show_default=True, help="Which embeddings to compute and index.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=1000, show_default=True,
               help="Files per transaction (each batch is all or nothing).")
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
+              help="Processes that read and embed files [default: one per CPU; 1: no "
+                   "worker processes].")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.pass_context
 def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
-           tags: tuple[str, ...], method: str, batch_size: int, as_json: bool) -> None:
+           tags: tuple[str, ...], method: str, batch_size: int, jobs: int | None,
+           as_json: bool) -> None:
     """Store every behavior tree of files, directories (recursive), globs or - (stdin).
 
     Re-running is safe: stored content is recognised as duplicate, changed files replace
@@ -135,13 +139,13 @@ def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
 
     methods = ("word", "sentence", "typed") if method == "all" else (method,)
     kb = _kb(ctx)
-    total = sum(1 for _ in expand(paths))
     show = sys.stderr.isatty() and not as_json
+    total = sum(1 for _ in expand(paths)) if show else 0
     try:
         with click.progressbar(length=total, label="ingesting", file=sys.stderr) if show \
                 else _NullBar() as bar:
             report = kb.ingest(paths, category=category, tags=tags, methods=methods,
-                               batch_size=batch_size, progress=bar.update)
+                               batch_size=batch_size, jobs=jobs, progress=bar.update)
     except KeyboardInterrupt:
         raise _Interrupted("interrupted: every batch committed so far is kept; run the same "
                            "command again to finish") from None

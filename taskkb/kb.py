@@ -16,7 +16,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Callable, Iterable, Mapping, Sequence
+import os
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -27,7 +28,9 @@ from taskkb.tree import Kind, Node, Tree
 if TYPE_CHECKING:
     import numpy as np
 
+    from taskkb.encoders.identity import ModelIdentity
     from taskkb.index import VectorIndex
+    from taskkb.ingestion import PreparedTree
     from taskkb.methods import EmbeddingMethod
     from taskkb.store import AddOutcome, Store, StoredTask, Transaction
 
@@ -37,6 +40,7 @@ DEFAULT_BATCH = 1000
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
 RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
+COLLECT_EVERY = 16  # batches between two young garbage collections during an ingest
 
 
 @dataclass(frozen=True)
@@ -88,7 +92,8 @@ class IngestReport:
 class _Pending:
     """A tree read in this batch, on its way to the store."""
 
-    tree: Tree
+    prepared: PreparedTree
+    models: Mapping[str, ModelIdentity]  # the model of each of ``prepared``'s vectors
     source: str
     source_xml: str | None
     category: str | None
@@ -106,53 +111,32 @@ class _LiveIndex:
     path: Path | None
 
 
-@dataclass(frozen=True)
-class _Read:
-    """One input file as read: its trees, or why it was rejected."""
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[Callable[[], None]]:
+    """Python's cyclic garbage collector off during a bulk ingest, one young collection per
+    batch instead.
 
-    name: str
-    has_path: bool
-    trees: tuple[Tree, ...] = ()
-    main_tree_id: str | None = None
-    format: str = ""
-    text: str | None = None
-    error: str | None = None
+    An ingest allocates millions of short-lived, acyclic objects (nodes, tuples, rows); the
+    collector's automatic passes over them, and over the word model's vocabulary, cost a
+    quarter of the ingest time. Reference counting still frees everything as usual.
+    """
+    import gc
 
+    was_enabled = gc.isenabled()
+    batches = 0
 
-def _read_source(source: Any) -> _Read:
-    """Read and parse one input; never raises for bad input (it is reported instead)."""
-    from taskkb.formats import DEFAULT_LIMITS, read_text
-    from taskkb.formats.safexml import read_bounded
-    from taskkb.sources import read_stdin
+    def between_batches() -> None:
+        nonlocal batches
+        batches += 1
+        if was_enabled and batches % COLLECT_EVERY == 0:
+            gc.collect(1)  # the few cycles (a transaction's) are freed young
 
+    gc.disable()
     try:
-        if source.path is None:
-            data = read_stdin(DEFAULT_LIMITS.max_bytes)
-            doc = read_text(data, source=source.name)
-        else:
-            data = read_bounded(source.path, DEFAULT_LIMITS)
-            suffix = source.path.suffix.lower()
-            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
-            doc = read_text(data, source=source.name, fmt=fmt, base_dir=source.path.parent)
-    except TaskKBError as exc:
-        return _Read(source.name, source.path is not None, error=str(exc))
-    except OSError as exc:
-        return _Read(source.name, source.path is not None, error=exc.strerror or str(exc))
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
-    return _Read(source.name, source.path is not None, doc.trees, doc.main_tree_id,
-                 doc.format, text)
-
-
-def ref_map(tree: Tree) -> dict[str, bool]:
-    """Every ``SubTree`` ID the tree uses, with whether every use of it is linked (one walk)."""
-    refs: dict[str, bool] = {}
-    for _, n in tree.walk():
-        if n.kind is Kind.SUBTREE:
-            refs[n.id] = refs.get(n.id, True) and bool(n.children)
-    return refs
+        yield between_batches
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def unresolved_ids(tree: Tree) -> set[str]:
@@ -229,6 +213,9 @@ class KnowledgeBase:
 
     # -- writing -----------------------------------------------------------------------
 
+    def _method_map(self, methods: Sequence[str]) -> dict[str, EmbeddingMethod]:
+        return {name: self.method(name) for name in methods}
+
     def add(
         self,
         tree: Tree,
@@ -241,7 +228,11 @@ class KnowledgeBase:
         methods: Sequence[str] = ("word",),
     ) -> AddOutcome:
         """Store one tree (resolving its sub-trees against the knowledge base) and embed it."""
-        pending = _Pending(tree, source, source_xml, category, tuple(tags), dict(meta or {}))
+        from taskkb.ingestion import prepare_trees
+
+        prepared, models = prepare_trees([tree], self._method_map(methods))
+        pending = _Pending(prepared[0], models, source, source_xml, category, tuple(tags),
+                           dict(meta or {}))
         report = IngestReport()
         with self.store.transaction() as tx:
             outcomes = self._write_batch(tx, [pending], methods, report, prune={})
@@ -255,6 +246,7 @@ class KnowledgeBase:
         tags: Iterable[str] = (),
         methods: Sequence[str] = ("word",),
         batch_size: int = DEFAULT_BATCH,
+        jobs: int | None = None,
         progress: Callable[[int], None] | None = None,
     ) -> IngestReport:
         """Read files, directories (recursive), globs or ``-`` and store every tree in them.
@@ -262,41 +254,51 @@ class KnowledgeBase:
         Each batch of ``batch_size`` files is one transaction; a bad file is reported and
         skipped. A ``manifest.json`` at the top of an ingested directory (as in the bundled
         corpus) gives each listed file's category and tags (its ``split``); ``category`` and
-        ``tags`` given here win over it.
+        ``tags`` given here win over it. ``jobs`` processes read and embed the files (``None``:
+        one per CPU; 1: all in this process; see :mod:`taskkb.ingestion`).
         """
+        from taskkb.ingestion import DEFAULT_CHUNK, prepared_chunks
         from taskkb.sources import expand
 
         if batch_size < 1:
             raise TaskKBError("batch size must be at least 1")
+        if jobs is not None and jobs < 1:
+            raise TaskKBError("jobs must be at least 1")
         inputs = list(inputs)
         labels = _manifest_labels(inputs)
         sources = list(expand(inputs))
         report = IngestReport()
         tags = tuple(tags)
-        reads = map(_read_source, sources)
-        for start in range(0, len(sources), batch_size):
-            chunk = sources[start : start + batch_size]
-            pending: list[_Pending] = []
-            prune: dict[str, set[str]] = {}
-            for src in chunk:
-                got = next(reads)
-                report.files += 1
-                if got.error is not None:
-                    report.rejected.append({"file": got.name, "reason": got.error})
-                    continue
-                label = labels.get(str(src.path.resolve())) if labels and src.path else None
-                cat = category if category is not None else (label or {}).get("category")
-                file_tags = tags or tuple((label or {}).get("tags", ()))
-                for tree in got.trees:
-                    meta = {"main": tree.id == got.main_tree_id, "format": got.format}
-                    pending.append(_Pending(tree, got.name, got.text, cat, file_tags, meta))
-                if got.has_path:
-                    prune[got.name] = {t.id for t in got.trees}
-            if pending or prune:
-                with self.store.transaction() as tx:
-                    self._write_batch(tx, pending, methods, report, prune)
-            if progress is not None:
-                progress(len(chunk))
+        chunks = prepared_chunks(sources, self._method_map(methods), jobs=jobs,
+                                 chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size)
+        files = ((got, chunk.models) for chunk in chunks for got in chunk.files)
+        with _collector_paused() as between_batches:
+            for start in range(0, len(sources), batch_size):
+                chunk_sources = sources[start : start + batch_size]
+                pending: list[_Pending] = []
+                prune: dict[str, set[str]] = {}
+                for src in chunk_sources:
+                    got, models = next(files)
+                    report.files += 1
+                    if got.error is not None:
+                        report.rejected.append({"file": got.name, "reason": got.error})
+                        continue
+                    label = (labels.get(os.path.realpath(src.path)) if labels and src.path
+                             else None)
+                    cat = category if category is not None else (label or {}).get("category")
+                    file_tags = tags or tuple((label or {}).get("tags", ()))
+                    for tree in got.trees:
+                        meta = {"main": tree.tree_id == got.main_tree_id, "format": got.format}
+                        pending.append(_Pending(tree, models, got.name, got.text, cat,
+                                                file_tags, meta))
+                    if got.has_path:
+                        prune[got.name] = {t.tree_id for t in got.trees}
+                if pending or prune:
+                    with self.store.transaction() as tx:
+                        self._write_batch(tx, pending, methods, report, prune)
+                between_batches()
+                if progress is not None:
+                    progress(len(chunk_sources))
         report.unresolved = self.store.unresolved_refs()
         for name in methods:
             self.sync_index(name, save=True)
@@ -314,16 +316,28 @@ class KnowledgeBase:
                 library[ref] = stored[-1].tree()  # the newest definition
         return library
 
-    def _resolve(self, tx: Transaction, trees: list[Tree], batch: Mapping[str, Tree]) -> list[Tree]:
+    def _link_batch(self, tx: Transaction, pending: list[_Pending], methods: Sequence[str]
+                    ) -> None:
+        """Link the batch's unresolved sub-tree references to definitions in the batch or
+        the store; a tree that changed this way is prepared again (here)."""
         from taskkb.formats import resolve_subtrees
+        from taskkb.ingestion import prepare_trees
 
-        wanted = set().union(*(unresolved_ids(t) for t in trees)) if trees else set()
+        wanted = set().union(*(p.prepared.unresolved for p in pending)) if pending else set()
         if not wanted:
-            return trees
-        library = self._library(tx, wanted, batch)
-        if not library:
-            return trees
-        return list(resolve_subtrees(trees, library).trees)
+            return
+        batch_defs: dict[str, Tree] = {}
+        for p in pending:
+            if p.prepared.tree_id in wanted and p.prepared.tree_id not in batch_defs:
+                batch_defs[p.prepared.tree_id] = p.prepared.get_tree()
+        library = self._library(tx, wanted, batch_defs)
+        users = [p for p in pending if not p.prepared.unresolved.isdisjoint(library)]
+        if not users:
+            return
+        linked = resolve_subtrees([p.prepared.get_tree() for p in users], library).trees
+        again, models = prepare_trees(list(linked), self._method_map(methods))
+        for p, prepared in zip(users, again, strict=True):
+            p.prepared, p.models = prepared, models
 
     def _write_batch(
         self,
@@ -335,21 +349,16 @@ class KnowledgeBase:
     ) -> list[AddOutcome]:
         from taskkb.store import TaskRecord
 
-        batch_defs: dict[str, Tree] = {}
-        for p in pending:
-            batch_defs.setdefault(p.tree.id, p.tree)
-        resolved = self._resolve(tx, [p.tree for p in pending], batch_defs)
-        for p, tree in zip(pending, resolved, strict=True):
-            p.tree = tree
+        self._link_batch(tx, pending, methods)
         records = [
-            TaskRecord.from_tree(p.tree, p.source, source_xml=p.source_xml,
-                                 category=p.category, tags=p.tags, meta=p.meta)
+            TaskRecord(p.prepared.tree_id, p.source, p.prepared.canonical_json,
+                       p.prepared.content_hash, p.source_xml, p.category, p.tags, p.meta)
             for p in pending
         ]
         outcomes = tx.add_tasks(records)
         if prune:
             report.removed += len(tx.prune_sources(prune))
-        fresh: list[tuple[int, Tree]] = []
+        fresh: list[tuple[int, PreparedTree, Mapping[str, ModelIdentity]]] = []
         for p, outcome in zip(pending, outcomes, strict=True):
             if outcome.status == "duplicate":
                 report.duplicates += 1
@@ -358,57 +367,86 @@ class KnowledgeBase:
                 report.updated += 1
             else:
                 report.stored += 1
-            fresh.append((outcome.task_id, p.tree))
-        self._embed_and_link(tx, fresh, methods)
+            fresh.append((outcome.task_id, p.prepared, p.models))
+        self._store_prepared(tx, fresh, methods)
         report.reembedded += self._update_dependents(tx, fresh, methods)
         return outcomes
 
-    def _embed_and_link(
-        self, tx: Transaction, items: list[tuple[int, Tree]], methods: Sequence[str]
+    def _store_prepared(
+        self,
+        tx: Transaction,
+        items: Sequence[tuple[int, PreparedTree, Mapping[str, ModelIdentity]]],
+        methods: Sequence[str],
     ) -> None:
-        """Vectors of every method and the sub-tree references, for freshly written tasks."""
+        """The vectors of every method and the sub-tree references of freshly written tasks."""
+        import numpy as np
+
         if not items:
             return
-        ids = [task_id for task_id, _ in items]
-        trees = [tree for _, tree in items]
         for name in methods:
-            method = self.method(name)
-            batch = method.embed(trees)
-            model = tx.get_or_create_model(batch.model)
-            tx.put_vectors(name, model.id, ids, batch.vectors)
-        tx.set_refs_many({task_id: ref_map(tree) for task_id, tree in items})
+            groups: dict[ModelIdentity, tuple[list[int], list[bytes]]] = {}
+            for task_id, prepared, models in items:
+                ids, rows = groups.setdefault(models[name], ([], []))
+                ids.append(task_id)
+                rows.append(prepared.vectors[name])
+            for identity, (ids, rows) in groups.items():
+                model = tx.get_or_create_model(identity)
+                vectors = np.frombuffer(b"".join(rows), dtype="<f4").reshape(len(ids), -1)
+                tx.put_vectors(name, model.id, ids, vectors)
+        tx.set_refs_many({task_id: prepared.refs for task_id, prepared, _ in items})
 
     def _update_dependents(
-        self, tx: Transaction, fresh: list[tuple[int, Tree]], methods: Sequence[str]
+        self,
+        tx: Transaction,
+        fresh: Sequence[tuple[int, PreparedTree, Mapping[str, ModelIdentity]]],
+        methods: Sequence[str],
     ) -> int:
         """Re-link and re-embed stored tasks that use a tree this batch (re)defined.
 
         Transitively: a task whose content changed this way is itself a new definition for
         the tasks that use it, up to ``MAX_RESOLVE_ROUNDS`` levels.
         """
+        from taskkb.ingestion import prepare_trees
+
         touched = 0
-        done = {task_id for task_id, _ in fresh}
-        defined = {tree.id: tree for _, tree in fresh}
+        done = {task_id for task_id, _, _ in fresh}
+        defined = {prepared.tree_id: prepared for _, prepared, _ in fresh}
         for _ in range(MAX_RESOLVE_ROUNDS):
             users = set(tx.tasks_referring_to_any(defined)) - done if defined else set()
             if not users:
                 break
+            trees = {tree_id: prepared.get_tree() for tree_id, prepared in defined.items()}
             relinked: list[tuple[StoredTask, Tree]] = []
             for task in tx.get_tasks(sorted(users)):
                 old = task.tree()
-                stale = subtree_ids(old) & set(defined)
+                stale = subtree_ids(old) & set(trees)
                 relinked.append((task, Tree(old.id, unlink(old.root, stale))))
-            trees = self._resolve(tx, [t for _, t in relinked], defined)
+            linked = self._resolve(tx, [t for _, t in relinked], trees)
             changed: list[tuple[int, Tree]] = []
-            for (task, _), tree in zip(relinked, trees, strict=True):
+            for (task, _), tree in zip(relinked, linked, strict=True):
                 done.add(task.id)
                 outcome = tx.replace_content(task.id, tree.canonical_json(), tree.content_hash)
                 if outcome.status == "updated":
                     changed.append((outcome.task_id, tree))
-            self._embed_and_link(tx, changed, methods)
+            again, models = prepare_trees([t for _, t in changed], self._method_map(methods))
+            items = [(task_id, p, models) for (task_id, _), p in zip(changed, again,
+                                                                        strict=True)]
+            self._store_prepared(tx, items, methods)
             touched += len(changed)
-            defined = {tree.id: tree for _, tree in changed}
+            defined = {p.tree_id: p for _, p, _ in items}
         return touched
+
+    def _resolve(self, tx: Transaction, trees: list[Tree], batch: Mapping[str, Tree]
+                 ) -> list[Tree]:
+        from taskkb.formats import resolve_subtrees
+
+        wanted = set().union(*(unresolved_ids(t) for t in trees)) if trees else set()
+        if not wanted:
+            return trees
+        library = self._library(tx, wanted, batch)
+        if not library:
+            return trees
+        return list(resolve_subtrees(trees, library).trees)
 
     def remove(self, task_id: int) -> bool:
         """Delete a task (its vectors go with it); False when there was none."""

@@ -15,12 +15,12 @@ TREE_SUFFIXES = (".xml", ".json")
 STDIN = "-"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Source:
     """One input: a file path, or standard input (``path is None``, ``name == "-"``)."""
 
     name: str
-    path: Path | None
+    path: str | None
 
 
 def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> Iterator[Source]:
@@ -28,9 +28,11 @@ def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> 
 
     A directory is walked recursively for files with one of ``suffixes``; a pattern with
     ``*``, ``?`` or ``[`` is a glob (``**`` recursive); ``-`` is standard input; a plain file is
-    taken whatever its suffix. A name that matches nothing is the user's mistake.
+    taken whatever its suffix. A name that matches nothing is the user's mistake. Names are
+    spelled as :class:`pathlib.Path` spells them (``./a//b.xml`` is ``a/b.xml``), built as
+    plain strings: a ``Path`` per file is a measurable part of a bulk ingest.
     """
-    seen: set[Path] = set()
+    seen: set[str] = set()
     for item in inputs:
         if item == STDIN:
             yield Source(STDIN, None)
@@ -39,32 +41,33 @@ def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> 
             matches = sorted(glob.glob(item, recursive=True))
             if not matches:
                 raise TaskKBError(f"{item}: no file matches this pattern")
-            candidates = [Path(m) for m in matches]
+            candidates = [str(Path(m)) for m in matches]
         else:
-            candidates = [Path(item)]
+            candidates = [str(Path(item))]
         for path in candidates:
-            if path.is_dir():
+            if os.path.isdir(path):
                 files = _walk(path, suffixes)
-            elif path.exists():
+            elif os.path.exists(path):
                 files = [path]
             else:
                 raise TaskKBError(f"{path}: no such file or directory")
             for f in files:
-                # abspath, not resolve(): no system call per file (a file reached through a
+                # abspath, not realpath: no system call per file (a file reached through a
                 # link is still stored once: its content hash is the same).
-                key = Path(os.path.abspath(f))
+                key = os.path.abspath(f)
                 if key not in seen:
                     seen.add(key)
-                    yield Source(str(f), f)
+                    yield Source(f, f)
 
 
-def _walk(root: Path, suffixes: tuple[str, ...]) -> list[Path]:
-    found: list[Path] = []
+def _walk(root: str, suffixes: tuple[str, ...]) -> list[str]:
+    found: list[str] = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        base = str(Path(dirpath))  # one Path per directory, as Path(dirpath) / name spells it
         for name in sorted(filenames):
             if name.lower().endswith(suffixes):
-                found.append(Path(dirpath) / name)
+                found.append(name if base == "." else os.path.join(base, name))
     return found
 
 

@@ -81,6 +81,7 @@ SCHEMA_HEAD = "0001"
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 """How long a SQLite writer waits for another process's write to finish."""
 
+SQLITE_CACHE_KIB = 65536  # page cache per connection, at most (SQLite's default is 2 MiB)
 _CHUNK = 500  # ids per IN (...) list: far below SQLite's and PostgreSQL's parameter limits
 _WRITE = "taskkb_write"  # execution option marking a writer's connection
 _PG_MIGRATION_LOCK = 0x7461736B6B62  # "taskkb": advisory lock held while migrating
@@ -370,6 +371,9 @@ def _on_sqlite_connect(dbapi_conn: Any, _record: Any) -> None:
         cur.execute("PRAGMA foreign_keys = ON")
         _set_wal(cur)
         cur.execute("PRAGMA synchronous = NORMAL")  # safe with WAL: consistent after a crash
+        # A page cache that holds the indexes of a large knowledge base (content hashes are
+        # random keys: with the 2 MiB default, every insert reads index pages back).
+        cur.execute(f"PRAGMA cache_size = -{SQLITE_CACHE_KIB}")
     finally:
         cur.close()
 
@@ -576,6 +580,26 @@ def _aware(value: datetime) -> datetime:
     return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
+def _in(conn: Connection, column: Any, values: Sequence[Any]) -> sa.ColumnElement[bool]:
+    """``column IN values`` with the values in one bound parameter.
+
+    SQLite reads them from a JSON array (``json_each``), PostgreSQL from an array
+    (``= ANY``): the statement is then the same whatever the number of values, compiled and
+    cached once, where ``IN (?, ?, ...)`` is rendered anew for every list (a fifth of the
+    database time of an ingest). Other databases get the plain ``IN``.
+    """
+    name = conn.dialect.name
+    if name == "sqlite":
+        array = sa.bindparam(None, json.dumps(list(values)), type_=sa.String)
+        return column.in_(sa.select(sa.literal_column("value")).select_from(
+            sa.func.json_each(array)))
+    if name == "postgresql":
+        from sqlalchemy.dialects.postgresql import ARRAY
+
+        return column == sa.any_(sa.bindparam(None, list(values), type_=ARRAY(column.type)))
+    return column.in_(values)
+
+
 def _chunks(items: Sequence[Any], size: int = _CHUNK) -> Iterator[Sequence[Any]]:
     for start in range(0, len(items), size):
         yield items[start : start + size]
@@ -719,7 +743,7 @@ class Reader:
         found: dict[int, StoredTask] = {}
         unique = list(dict.fromkeys(int(i) for i in task_ids))
         for chunk in _chunks(unique):
-            q = sa.select(*_TASK_COLUMNS).where(tasks.c.id.in_(chunk))
+            q = sa.select(*_TASK_COLUMNS).where(_in(self._conn, tasks.c.id, chunk))
             found.update((r.id, _task(r)) for r in self._conn.execute(q))
         return [found[i] for i in unique if i in found]
 
@@ -755,7 +779,8 @@ class Reader:
         """The ids of the stored tasks with these content hashes (absent ones left out)."""
         found: dict[str, int] = {}
         for chunk in _chunks(list(dict.fromkeys(hashes))):
-            q = sa.select(tasks.c.content_hash, tasks.c.id).where(tasks.c.content_hash.in_(chunk))
+            q = sa.select(tasks.c.content_hash, tasks.c.id).where(
+                _in(self._conn, tasks.c.content_hash, chunk))
             found.update((r[0], r[1]) for r in self._conn.execute(q))
         return found
 
@@ -850,7 +875,7 @@ class Reader:
         found: dict[int, bytes] = {}
         for chunk in _chunks(list(dict.fromkeys(int(i) for i in task_ids))):
             q = sa.select(e.task_id, e.vector).where(
-                e.method == method, e.model_id == model_id, e.task_id.in_(chunk)
+                e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
             )
             found.update((r[0], r[1]) for r in self._conn.execute(q))
         ids = sorted(found)
@@ -882,7 +907,7 @@ class Reader:
         s = subtree_refs.c
         found: set[int] = set()
         for chunk in _chunks(sorted(set(ref_ids))):
-            q = sa.select(s.task_id).where(s.ref_id.in_(chunk))
+            q = sa.select(s.task_id).where(_in(self._conn, s.ref_id, chunk))
             found.update(self._conn.execute(q).scalars())
         return sorted(found)
 
@@ -1032,7 +1057,7 @@ class Transaction(Reader):
         keys = {(r.source, r.tree_id) for r in batch if r.source != STDIN_SOURCE}
         owner_of: dict[Key, int] = {}
         for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys))):
-            q = sa.select(o.source, o.tree_id, o.task_id).where(o.source.in_(chunk))
+            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
             owner_of.update(
                 ((r.source, r.tree_id), r.task_id)
                 for r in self._conn.execute(q)
@@ -1042,18 +1067,18 @@ class Transaction(Reader):
         cols = (t.id, t.content_hash, t.source, t.from_stdin)
         for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch))):
             rows.update((r.id, r) for r in self._conn.execute(
-                sa.select(*cols).where(t.content_hash.in_(chunk))
+                sa.select(*cols).where(_in(self._conn, t.content_hash, chunk))
             ))
         for chunk in _chunks(sorted(set(owner_of.values()) - set(rows))):
             rows.update((r.id, r) for r in self._conn.execute(
-                sa.select(*cols).where(t.id.in_(chunk))
+                sa.select(*cols).where(_in(self._conn, t.id, chunk))
             ))
         slots = {
             i: _Slot(i, r.content_hash, r.source, set(), bool(r.from_stdin))
             for i, r in rows.items()
         }
         for chunk in _chunks(sorted(slots)):
-            q = sa.select(o.task_id, o.source, o.tree_id).where(o.task_id.in_(chunk))
+            q = sa.select(o.task_id, o.source, o.tree_id).where(_in(self._conn, o.task_id, chunk))
             for r in self._conn.execute(q):
                 slots[r.task_id].occs.add((r.source, r.tree_id))
         by_hash = {slot.hash: slot for slot in slots.values()}
@@ -1099,7 +1124,7 @@ class Transaction(Reader):
             _insert_rows(self._conn, tasks, [slot.values or {} for slot in live])
             new_ids: dict[str, int] = {}
             for chunk in _chunks([slot.hash for slot in live]):
-                q = sa.select(t.content_hash, t.id).where(t.content_hash.in_(chunk))
+                q = sa.select(t.content_hash, t.id).where(_in(self._conn, t.content_hash, chunk))
                 new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
             for slot in live:
                 slot.id = new_ids[slot.hash]
@@ -1112,7 +1137,8 @@ class Transaction(Reader):
         live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
         stdin_ids = [slot.id for slot in live_slots.values() if slot.stdin_changed]
         for chunk in _chunks(stdin_ids):
-            self._conn.execute(sa.update(tasks).where(t.id.in_(chunk)).values(from_stdin=True))
+            self._conn.execute(
+                sa.update(tasks).where(_in(self._conn, t.id, chunk)).values(from_stdin=True))
         # A task that lost the key of its primary source names another holder instead.
         losers = {
             id(slot): slot
@@ -1141,8 +1167,10 @@ class Transaction(Reader):
             [{"b_id": i, **{f"b_{c}": (updated[i].values or {})[c] for c in cols}} for i in ids],
         )
         for chunk in _chunks(ids):
-            self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id.in_(chunk)))
-            self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id.in_(chunk)))
+            self._conn.execute(
+                sa.delete(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk)))
+            self._conn.execute(
+                sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
         self._log_removals(ids)
 
     def _set_primary(self, slots: Sequence[_Slot]) -> None:
@@ -1216,7 +1244,7 @@ class Transaction(Reader):
         gone: list[int] = []
         unique = list(dict.fromkeys(int(i) for i in task_ids))
         for chunk in _chunks(unique):
-            q = sa.delete(tasks).where(tasks.c.id.in_(chunk)).returning(tasks.c.id)
+            q = sa.delete(tasks).where(_in(self._conn, tasks.c.id, chunk)).returning(tasks.c.id)
             gone.extend(int(i) for i in self._conn.execute(q).scalars())
         if gone:
             self._log_removals(gone)
@@ -1243,7 +1271,7 @@ class Transaction(Reader):
         wanted = {source: set(ids) for source, ids in keep.items()}
         stale: list[tuple[str, str, int]] = []
         for chunk in _chunks(list(wanted)):
-            q = sa.select(o.source, o.tree_id, o.task_id).where(o.source.in_(chunk))
+            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
             stale.extend(
                 (r.source, r.tree_id, r.task_id)
                 for r in self._conn.execute(q)
@@ -1268,11 +1296,11 @@ class Transaction(Reader):
         primary: dict[int, tuple[str, bool]] = {}
         for chunk in _chunks(ids):
             for r in self._conn.execute(
-                sa.select(o.task_id, o.source).where(o.task_id.in_(chunk))
+                sa.select(o.task_id, o.source).where(_in(self._conn, o.task_id, chunk))
             ):
                 held[r.task_id].add(r.source)
             for r in self._conn.execute(
-                sa.select(t.id, t.source, t.from_stdin).where(t.id.in_(chunk))
+                sa.select(t.id, t.source, t.from_stdin).where(_in(self._conn, t.id, chunk))
             ):
                 primary[r.id] = (r.source, bool(r.from_stdin))
         orphans = [i for i in ids if not held[i] and not primary[i][1]]
@@ -1315,7 +1343,7 @@ class Transaction(Reader):
         for chunk in _chunks(order):
             self._conn.execute(
                 sa.delete(embeddings).where(
-                    e.method == method, e.model_id == model_id, e.task_id.in_(chunk)
+                    e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
                 )
             )
         rows = [
@@ -1371,7 +1399,8 @@ class Transaction(Reader):
             return
         ids = [int(i) for i in refs]
         for chunk in _chunks(ids):
-            self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id.in_(chunk)))
+            self._conn.execute(
+                sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
         rows = []
         for task_id, given in refs.items():
             pairs = given.items() if isinstance(given, Mapping) else ((r, False) for r in given)

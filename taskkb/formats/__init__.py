@@ -75,6 +75,8 @@ class Document:
             package, or text read without a base directory); their trees stay unresolved.
         included_trees: the trees those included files define (resolved likewise).
         warnings: what was odd but not fatal (a ``main_tree_to_execute`` naming no tree).
+        has_subtrees: False when no tree of the file has a ``SubTree`` node (the reader
+            knows it for free; ``True`` means "maybe").
     """
 
     trees: tuple[Tree, ...]
@@ -87,6 +89,7 @@ class Document:
     missing_includes: tuple[str, ...] = ()
     included_trees: tuple[Tree, ...] = field(default=(), repr=False)
     warnings: tuple[str, ...] = ()
+    has_subtrees: bool = True
 
     @property
     def main(self) -> Tree | None:

@@ -261,7 +261,7 @@ def _err(reason: str, f_source: str, line: int | None, chain: tuple[str, ...]) -
     return FormatError(reason, f_source, line)
 
 
-def _collect(root: etree._Element, source: str, base_dir: Path | None, state: _State,
+def _collect(root: etree._Element, source: str, base_dir: str | None, state: _State,
              stack: tuple[str, ...], chain: tuple[str, ...]) -> _File:
     """Structure of one parsed file; reads its includes (recursively) into ``state``."""
     if not isinstance(root.tag, str) or root.tag != "root":
@@ -300,7 +300,7 @@ def _collect(root: etree._Element, source: str, base_dir: Path | None, state: _S
     return f
 
 
-def _include(el: etree._Element, f: _File, base_dir: Path | None, state: _State,
+def _include(el: etree._Element, f: _File, base_dir: str | None, state: _State,
              stack: tuple[str, ...], chain: tuple[str, ...]) -> None:
     where = f"{f.source}:{el.sourceline}"
     path_attr = el.get("path")
@@ -314,7 +314,7 @@ def _include(el: etree._Element, f: _File, base_dir: Path | None, state: _State,
         if base_dir is None:
             f.missing.append(f"{path_attr} (text read without a base directory)")
             return
-        target = base_dir / target
+        target = Path(base_dir) / target
     resolved = os.path.normpath(os.path.abspath(target))
     if resolved in stack:
         cycle = " -> ".join((*stack[stack.index(resolved):], resolved))
@@ -334,7 +334,8 @@ def _include(el: etree._Element, f: _File, base_dir: Path | None, state: _State,
         sub_root = parse_xml(read_bounded(resolved, state.limits), resolved, state.limits)
     except FormatError as exc:
         raise _err(exc.reason, exc.source or resolved, exc.line, sub_chain) from None
-    sub = _collect(sub_root, resolved, Path(resolved).parent, state, (*stack, resolved), sub_chain)
+    sub = _collect(sub_root, resolved, os.path.dirname(resolved), state, (*stack, resolved),
+                   sub_chain)
     state.files[resolved] = sub
     state.order.append(resolved)
     f.includes.append(resolved)
@@ -452,8 +453,10 @@ def read_btcpp(
     """Read one BehaviorTree.CPP XML text (and the files it includes) into a Document."""
     state = _State(limits)
     root = parse_xml(text, source, limits)
-    base = Path(base_dir) if base_dir is not None else None
-    top_key = os.path.normpath(os.path.abspath(source)) if base is not None else source
+    base = os.fspath(base_dir) if base_dir is not None else None
+    top_key = source  # the include-cycle key of the file itself (a path only when it matters)
+    if base is not None and root.find("include") is not None:
+        top_key = os.path.normpath(os.path.abspath(source))
     top = _collect(root, source, base, state, (top_key,), ())
     if not top.trees:
         raise FormatError("no <BehaviorTree> in the file", source, top.root_line)
@@ -514,6 +517,7 @@ def read_btcpp(
         missing_includes=missing,
         included_trees=linked_inc.trees,
         warnings=tuple(warnings),
+        has_subtrees=has_refs,
     )
 
 

@@ -50,6 +50,8 @@ class EmbeddingMethod(Protocol):
 
     name: str
     linear: bool  # True when a tree's vector is a weighted sum of its leaves' vectors
+    # Optional ``parallel = True``: embed() may run in forked ingest workers (no threads,
+    # no TensorFlow); see taskkb.ingestion.
 
     @property
     def identity(self) -> ModelIdentity:

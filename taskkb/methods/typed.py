@@ -272,6 +272,7 @@ class TypedMethod:
         default=None, init=False, repr=False, compare=False)
 
     linear = True  # linear in the leaf vectors: transfer arithmetic is exact (see path_map)
+    parallel = True  # numpy and scipy only: safe to run in forked ingest workers
 
     def _wv(self) -> WordVectors:
         if self.vectors is None:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
@@ -72,24 +73,38 @@ def leaf_terms(
 
     The vector of ``node`` equals ``sum(weight * v(words))`` where ``v`` is Eq. (1).
     """
+    # On the ingest hot path: is_word_leaf and child_factor inlined, one decay table.
     terms: list[tuple[tuple[str, ...], float]] = []
     stack: list[tuple[Node, float]] = [(node, 1.0)]
-    exp = math.exp
+    words = rule.words
+    factors = _decay_table(decay)
+    pass_through = _PASS_THROUGH
     while stack:
         current, weight = stack.pop()
-        if is_word_leaf(current):
-            terms.append((rule.words(current), weight))
-            continue
         kids = current.children
         if not kids:
+            if current.kind in _WORD_LEAF_KINDS:  # actions, conditions, unresolved SubTree
+                terms.append((words(current), weight))
             continue
-        if current.kind in (Kind.DECORATOR, Kind.SUBTREE):
+        if current.kind in pass_through:
             stack.append((kids[0], weight))
             continue
         share = weight / len(kids)
-        for i, child in enumerate(kids):
-            stack.append((child, share * exp(-i / decay)))
+        if len(kids) <= len(factors):
+            stack.extend([(child, share * f) for child, f in zip(kids, factors, strict=False)])
+        else:
+            stack.extend([(child, share * math.exp(-i / decay)) for i, child in enumerate(kids)])
     return terms
+
+
+_WORD_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
+_PASS_THROUGH = frozenset({Kind.DECORATOR, Kind.SUBTREE})
+
+
+@lru_cache(maxsize=8)
+def _decay_table(decay: float, size: int = 64) -> tuple[float, ...]:
+    """``p(i)`` for the first ``size`` positions (exactly ``math.exp(-i / decay)``)."""
+    return tuple(math.exp(-i / decay) for i in range(size))
 
 
 def phrase_vectors(
@@ -238,6 +253,7 @@ class WordMethod:
         return EmbeddingBatch(self.name, wv.identity, vectors, oov, empty, [() for _ in trees])
 
     linear = True  # a tree is a weighted sum of its leaves: transfer arithmetic is exact
+    parallel = True  # numpy and scipy only: safe to run in forked ingest workers
 
     def path_weight(self, tree: TreeLike, path: str | Path) -> float:
         """The factor of the sub-tree at ``path`` in the tree's vector (see :func:`path_weight`)."""

@@ -1,0 +1,317 @@
+"""Preparing input files for the store, in worker processes when there are many.
+
+Preparing is everything an ingest needs from a file that does not depend on what the
+knowledge base holds: reading and parsing the file; and for each of its trees, the canonical
+JSON, the SHA-256 of that JSON, the sub-tree IDs the tree uses, and its vector under each
+method. This is the CPU-heavy part of an ingest. The main process keeps only what needs the
+database: deduplication, linking sub-trees across files, the writes.
+
+With ``jobs > 1``, chunks of files are prepared in forked worker processes while the main
+process writes the batches already prepared. Only strings, bytes and small dicts come back
+from a worker, because pickling :class:`~taskkb.tree.Node` trees costs more than parsing the
+XML again. The main process rebuilds a tree from its canonical JSON only when it needs one:
+to link a sub-tree reference that the knowledge base can resolve, or to re-link the stored
+tasks that use a tree just (re)defined.
+
+Workers are used on Linux only (fork: they inherit the loaded word vectors; no re-import of
+the caller's script), for methods that declare ``parallel = True`` (numpy and scipy only:
+``word`` and ``typed``; the sentence encoder's TensorFlow is not fork-safe), and never for
+standard input.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import sys
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from taskkb.errors import TaskKBError
+from taskkb.tree import Kind, Tree
+
+if TYPE_CHECKING:
+    from taskkb.encoders.identity import ModelIdentity
+    from taskkb.methods import EmbeddingMethod
+    from taskkb.sources import Source
+
+DEFAULT_CHUNK = 250  # files per unit of work sent to a worker
+MIN_FILES_PER_WORKER = 1000  # fewer files than this per worker: not worth forking
+WORKER_NICENESS = 5  # workers run at a lower priority than the process that writes
+
+
+def ref_map(tree: Tree) -> dict[str, bool]:
+    """Every ``SubTree`` ID the tree uses, with whether every use of it is linked (one walk)."""
+    refs: dict[str, bool] = {}
+    for _, n in tree.walk():
+        if n.kind is Kind.SUBTREE:
+            refs[n.id] = refs.get(n.id, True) and bool(n.children)
+    return refs
+
+
+@dataclass(slots=True)
+class PreparedTree:
+    """One tree, ready for the store.
+
+    ``refs`` maps each ``SubTree`` ID the tree uses to whether every use is linked;
+    ``vectors`` maps a method's name to the tree's float32 vector as bytes. ``tree`` is kept
+    when prepared in this process, and rebuilt from ``canonical_json`` on demand otherwise.
+    """
+
+    tree_id: str
+    canonical_json: str
+    content_hash: str
+    refs: dict[str, bool]
+    vectors: dict[str, bytes]
+    tree: Tree | None = None
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # Plain fields to and from a worker (the default for a slots class is slower).
+        return PreparedTree, (self.tree_id, self.canonical_json, self.content_hash, self.refs,
+                              self.vectors, self.tree)
+
+    @property
+    def unresolved(self) -> set[str]:
+        """IDs of the ``SubTree`` leaves no definition was linked to."""
+        return {ref for ref, linked in self.refs.items() if not linked}
+
+    def get_tree(self) -> Tree:
+        """The tree itself (rebuilt from its canonical JSON the first time, if need be)."""
+        if self.tree is None:
+            self.tree = Tree.from_dict(json.loads(self.canonical_json))
+        return self.tree
+
+
+@dataclass(slots=True)
+class PreparedFile:
+    """One input file as prepared: its trees, or why it was rejected."""
+
+    name: str
+    has_path: bool
+    trees: list[PreparedTree] = field(default_factory=list)
+    main_tree_id: str | None = None
+    format: str = ""
+    text: str | None = None
+    error: str | None = None
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return PreparedFile, (self.name, self.has_path, self.trees, self.main_tree_id,
+                              self.format, self.text, self.error)
+
+
+@dataclass(slots=True)
+class PreparedChunk:
+    """Prepared files, in input order, with the identity of each method's model."""
+
+    files: list[PreparedFile]
+    models: dict[str, ModelIdentity]
+
+
+def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
+    """Read and parse one input; never raises for bad input (it is reported instead).
+
+    Each tree comes with whether it may hold ``SubTree`` nodes (else its references need
+    no walk)."""
+    from taskkb.formats import DEFAULT_LIMITS, read_text
+    from taskkb.formats.safexml import read_bounded
+    from taskkb.sources import read_stdin
+
+    has_path = source.path is not None
+    try:
+        if source.path is None:
+            data = read_stdin(DEFAULT_LIMITS.max_bytes)
+            doc = read_text(data, source=source.name)
+        else:
+            data = read_bounded(source.path, DEFAULT_LIMITS)
+            name = source.name.lower()
+            fmt = "xml" if name.endswith(".xml") else "json" if name.endswith(".json") else None
+            doc = read_text(data, source=source.name, fmt=fmt,
+                            base_dir=os.path.dirname(source.path) or ".")
+    except TaskKBError as exc:
+        return PreparedFile(source.name, has_path, error=str(exc)), []
+    except OSError as exc:
+        return PreparedFile(source.name, has_path, error=exc.strerror or str(exc)), []
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None  # a declared non-UTF-8 encoding: the canonical JSON is kept anyway
+    got = PreparedFile(source.name, has_path, [], doc.main_tree_id, doc.format, text)
+    return got, [(tree, doc.has_subtrees) for tree in doc.trees]
+
+
+def prepare_trees(
+    trees: Sequence[Tree], methods: Mapping[str, EmbeddingMethod], *, keep_trees: bool = True,
+    may_refer: Sequence[bool] | None = None,
+) -> tuple[list[PreparedTree], dict[str, ModelIdentity]]:
+    """Canonical JSON, hash, references and every method's vector, for a batch of trees.
+
+    ``may_refer[i]`` False says tree ``i`` has no ``SubTree`` node (default: look)."""
+    vectors: dict[str, list[bytes]] = {}
+    models: dict[str, ModelIdentity] = {}
+    for name, method in methods.items():
+        batch = method.embed(trees) if trees else None
+        if batch is not None:
+            rows = batch.vectors.astype("<f4", copy=False)
+            vectors[name] = [row.tobytes() for row in rows]
+            models[name] = batch.model
+    out: list[PreparedTree] = []
+    sha256 = hashlib.sha256
+    for i, tree in enumerate(trees):
+        canonical = tree.canonical_json()
+        out.append(PreparedTree(
+            tree.id,
+            canonical,
+            sha256(canonical.encode("utf-8")).hexdigest(),
+            ref_map(tree) if may_refer is None or may_refer[i] else {},
+            {name: rows[i] for name, rows in vectors.items()},
+            tree if keep_trees else None,
+        ))
+    return out, models
+
+
+def prepare_sources(
+    sources: Sequence[Source], methods: Mapping[str, EmbeddingMethod], *,
+    keep_trees: bool = True,
+) -> PreparedChunk:
+    """Read and prepare a chunk of inputs (all their trees embedded as one batch)."""
+    files: list[PreparedFile] = []
+    trees: list[Tree] = []
+    may_refer: list[bool] = []
+    counts: list[int] = []
+    for source in sources:
+        got, file_trees = read_source(source)
+        files.append(got)
+        for tree, refers in file_trees:
+            trees.append(tree)
+            may_refer.append(refers)
+        counts.append(len(file_trees))
+    prepared, models = prepare_trees(trees, methods, keep_trees=keep_trees,
+                                     may_refer=may_refer)
+    start = 0
+    for got, n in zip(files, counts, strict=True):
+        got.trees = prepared[start : start + n]
+        start += n
+    return PreparedChunk(files, models)
+
+
+# --------------------------------------------------------------------------------------
+# Worker processes
+
+_WORKER_METHODS: dict[str, Any] = {}  # set in the parent before forking; read by workers
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _init_worker(parent: int) -> None:
+    """Worker initializer.
+
+    * The worker dies with the ingest: killed (``kill -9``) or crashed, the main process
+      cannot stop its pool, and a worker waiting for work would wait forever. The kernel
+      sends it SIGKILL when its parent goes (``PR_SET_PDEATHSIG``).
+    * Ctrl-C is the main process's to handle (it stops the pool and reports).
+    * Workers yield the CPU to the main process, whose writes are the critical path.
+    """
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    if os.getppid() != parent:  # the parent went before the line above: go too
+        os._exit(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICENESS)
+
+
+def _prepare_in_worker(sources: list[Source]) -> PreparedChunk:
+    return prepare_sources(sources, _WORKER_METHODS, keep_trees=False)
+
+
+def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, EmbeddingMethod],
+                 sources: Sequence[Source]) -> int:
+    """How many worker processes to use (0: prepare in this process).
+
+    ``jobs`` is the number of processes preparing files; 1 means no workers. ``None`` is one
+    per CPU, but only with at least :data:`MIN_FILES_PER_WORKER` files for each (forking
+    costs more than it saves on a small ingest). Workers need Linux (fork), methods with
+    ``parallel = True`` and no standard input; else there are none, whatever ``jobs`` says.
+    """
+    if not sys.platform.startswith("linux"):
+        return 0
+    if not all(getattr(m, "parallel", False) for m in methods.values()):
+        return 0
+    if any(s.path is None for s in sources):
+        return 0
+    if jobs is None:
+        return min(os.cpu_count() or 1, n_files // MIN_FILES_PER_WORKER)
+    return jobs if jobs > 1 else 0
+
+
+def prepared_chunks(
+    sources: Sequence[Source],
+    methods: Mapping[str, EmbeddingMethod],
+    *,
+    jobs: int | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+    ahead: int = 0,
+) -> Iterator[PreparedChunk]:
+    """The inputs, prepared, chunk by chunk in input order.
+
+    With workers, ``ahead`` files (a batch: what the consumer takes before it writes) plus two
+    chunks per worker are in flight ahead of the consumer: the workers go on while it
+    writes, and memory stays bounded whatever the number of files.
+    """
+    chunks = [list(sources[i : i + chunk_size]) for i in range(0, len(sources), chunk_size)]
+    workers = min(worker_count(jobs, len(sources), methods, sources), len(chunks))
+    if workers < 2 and jobs is None:  # one worker beside an idle writer gains nothing
+        workers = 0
+    if workers == 0:
+        for chunk in chunks:
+            yield prepare_sources(chunk, methods)
+        return
+
+    import multiprocessing
+    from concurrent.futures import Future, ProcessPoolExecutor
+
+    for method in methods.values():  # load models once, before forking
+        method.embed([])
+    _WORKER_METHODS.clear()
+    _WORKER_METHODS.update(methods)
+    window = -(-ahead // chunk_size) + 2 * workers
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                               initializer=_init_worker, initargs=(os.getpid(),))
+    try:
+        pending: deque[Future[PreparedChunk]] = deque()
+        todo = iter(chunks)
+        for chunk in todo:
+            pending.append(pool.submit(_prepare_in_worker, chunk))
+            if len(pending) >= window:
+                break
+        while pending:
+            done = pending.popleft().result()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append(pool.submit(_prepare_in_worker, nxt))
+            yield done
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        _WORKER_METHODS.clear()
+
+
+__all__ = [
+    "PreparedChunk",
+    "PreparedFile",
+    "PreparedTree",
+    "prepare_sources",
+    "prepare_trees",
+    "prepared_chunks",
+    "read_source",
+    "ref_map",
+    "worker_count",
+]
