@@ -283,7 +283,7 @@ def prepared_chunks(
         method.embed([])
     _WORKER_METHODS.clear()
     _WORKER_METHODS.update(methods)
-    window = -(-ahead // chunk_size) + 2 * workers
+    window = -(-2 * ahead // chunk_size) + 2 * workers
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
                                initializer=_init_worker, initargs=(os.getpid(),))
     try:

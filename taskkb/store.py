@@ -34,7 +34,7 @@ import functools
 import importlib.util
 import json
 import os
-from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -82,6 +82,7 @@ SQLITE_BUSY_TIMEOUT_MS = 30_000
 """How long a SQLite writer waits for another process's write to finish."""
 
 SQLITE_CACHE_KIB = 65536  # page cache per connection, at most (SQLite's default is 2 MiB)
+SQLITE_CHECKPOINT_PAGES = 16384  # WAL pages (4 KiB) between automatic checkpoints
 _CHUNK = 500  # ids per IN (...) list: far below SQLite's and PostgreSQL's parameter limits
 _WRITE = "taskkb_write"  # execution option marking a writer's connection
 _PG_MIGRATION_LOCK = 0x7461736B6B62  # "taskkb": advisory lock held while migrating
@@ -374,6 +375,9 @@ def _on_sqlite_connect(dbapi_conn: Any, _record: Any) -> None:
         # A page cache that holds the indexes of a large knowledge base (content hashes are
         # random keys: with the 2 MiB default, every insert reads index pages back).
         cur.execute(f"PRAGMA cache_size = -{SQLITE_CACHE_KIB}")
+        # Checkpoint the WAL into the database every 64 MiB rather than every 4 MiB: an
+        # ingest batch writes about 4 MiB, and each checkpoint ends in an fsync.
+        cur.execute(f"PRAGMA wal_autocheckpoint = {SQLITE_CHECKPOINT_PAGES}")
     finally:
         cur.close()
 
@@ -660,6 +664,35 @@ def _sqlite_datetime(value: datetime) -> str:
 _SQLITE_BIND: dict[type, Any] = {JSON: json.dumps, DateTime: _sqlite_datetime, Boolean: int}
 
 
+def _memoized(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """``convert`` with its results kept for the values of one bulk insert, which repeat
+    (the batch's time stamps, a file's tags, the same small metadata object).
+
+    The key keeps each value's type beside it, so ``True``, ``1`` and ``1.0`` (equal, and
+    hashing alike) are not mixed up; a value that cannot be hashed is converted each time.
+    """
+    seen: dict[Any, Any] = {}
+
+    def key_of(value: Any) -> Any:
+        if isinstance(value, dict):
+            return (dict, tuple((k, type(v), v) for k, v in value.items()))
+        if isinstance(value, list | tuple):
+            return (type(value), tuple((type(v), v) for v in value))
+        return (type(value), value)
+
+    def converted(value: Any) -> Any:
+        try:
+            key = key_of(value)
+            return seen[key]
+        except KeyError:
+            seen[key] = out = convert(value)
+            return out
+        except TypeError:  # unhashable inside
+            return convert(value)
+
+    return converted
+
+
 def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
     """A bulk INSERT. On SQLite it goes straight to the driver's ``executemany`` (values
     converted as SQLAlchemy's types would), which is about three times faster for the
@@ -671,7 +704,8 @@ def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any
         return
     cols = list(rows[0])
     convert = [
-        (i, f) for i, c in enumerate(cols) if (f := _SQLITE_BIND.get(type(table.c[c].type)))
+        (i, _memoized(f)) for i, c in enumerate(cols)
+        if (f := _SQLITE_BIND.get(type(table.c[c].type)))
     ]
     params = []
     for row in rows:

@@ -707,3 +707,23 @@ def test_installed_wheel_migrates_a_new_store(tmp_path: Path) -> None:
     assert Path(got["pkg"]).is_relative_to(venv) and Path(got["mig"]).is_relative_to(venv)
     assert TABLES | {"alembic_version"} <= set(got["tables"])
     assert got["status"] == "stored" and (elsewhere / "kb.sqlite").is_file()
+
+
+def test_bulk_insert_memo_keeps_values_of_equal_hash_apart() -> None:
+    """The bulk insert converts repeated values once; True, 1 and 1.0 must stay themselves."""
+    import json as _json
+
+    from taskkb.store import _memoized
+
+    calls: list[object] = []
+
+    def dumps(value: object) -> str:
+        calls.append(value)
+        return _json.dumps(value)
+
+    convert = _memoized(dumps)
+    values = [{"main": True}, {"main": 1}, {"main": 1.0}, {"main": True}, ["a"], ("a",),
+              {"n": [1, 2]}, {"n": [1, 2]}, {"a": 1, "b": 2}, {"b": 2, "a": 1}]
+    assert [convert(v) for v in values] == [_json.dumps(v) for v in values]
+    # Repeats were served from the memo; the unhashable one was converted each time.
+    assert len(calls) == len(values) - 1

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import re
 import stat
+import threading
 
 from lxml import etree
 
@@ -57,29 +58,45 @@ def _line_of(data: bytes, offset: int) -> int:
 
 
 def read_bounded(path: str | os.PathLike[str], limits: FormatLimits = DEFAULT_LIMITS) -> bytes:
-    """The bytes of a regular file of at most ``limits.max_bytes`` bytes, else FormatError."""
+    """The bytes of a regular file of at most ``limits.max_bytes`` bytes, else FormatError.
+
+    One ``open`` (non-blocking, so that a FIFO cannot hang it), ``fstat`` on what was opened,
+    and plain ``os.read`` calls: no Python file object per file.
+    """
     source = str(path)
     try:
-        st = os.stat(path)
+        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | _O_CLOEXEC)
     except FileNotFoundError:
         raise FormatError("no such file", source) from None
     except OSError as exc:
         raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise FormatError("not a regular file", source)
-    if st.st_size > limits.max_bytes:
-        raise FormatError(
-            f"file is {st.st_size} bytes, more than the limit of {limits.max_bytes}", source
-        )
     try:
-        with open(path, "rb") as fh:
-            # Ask for what the file holds (not the limit: a 16 MiB buffer per small file is
-            # what made reads slow); a file that grew meanwhile is read on up to the limit.
-            data = fh.read(st.st_size + 1)
-            if len(data) > st.st_size:
-                data += fh.read(max(0, limits.max_bytes + 1 - len(data)))
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FormatError("not a regular file", source)
+        if st.st_size > limits.max_bytes:
+            raise FormatError(
+                f"file is {st.st_size} bytes, more than the limit of {limits.max_bytes}",
+                source,
+            )
+        # Ask for what the file holds and one byte more (not the limit: a 16 MiB buffer per
+        # small file is what made reads slow); a file that grew meanwhile is read on up to
+        # the limit.
+        parts: list[bytes] = []
+        total = 0
+        ask = st.st_size + 1
+        while total <= limits.max_bytes:
+            block = os.read(fd, min(ask, limits.max_bytes + 1 - total))
+            if not block:
+                break
+            parts.append(block)
+            total += len(block)
+            ask = _READ_ON  # EOF expected; a file that grew is read on in blocks
     except OSError as exc:
         raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
+    finally:
+        os.close(fd)
+    data = parts[0] if len(parts) == 1 else b"".join(parts)  # b"" for an empty file
     if len(data) > limits.max_bytes:
         raise FormatError(f"file is larger than the limit of {limits.max_bytes} bytes", source)
     return data
@@ -169,7 +186,19 @@ def _skip_prolog(text: str, source: str) -> None:
             return
 
 
+_PARSERS = threading.local()
+
+
 def _parser() -> etree.XMLParser:
+    """This thread's hardened parser (made once: making one costs a fifth of a parse;
+    lxml parsers may be reused, not shared between threads)."""
+    parser = getattr(_PARSERS, "parser", None)
+    if parser is None:
+        parser = _PARSERS.parser = _new_parser()
+    return parser
+
+
+def _new_parser() -> etree.XMLParser:
     return etree.XMLParser(
         resolve_entities=False,
         no_network=True,
@@ -182,6 +211,9 @@ def _parser() -> etree.XMLParser:
     )
 
 
+_READ_ON = 65536
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 _LXML_LOCATION = re.compile(r",\s*line \d+, column \d+\s*$")
 
 
