@@ -341,6 +341,7 @@ def _include(el: etree._Element, f: _File, base_dir: str | None, state: _State,
     f.includes.append(resolved)
 
 
+_EXPLICIT_TAGS = catalog.EXPLICIT_TAGS
 _LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
 _COMPOSITE_KINDS = frozenset(k for k in Kind if k.is_composite)
 
@@ -366,7 +367,9 @@ class _Builder:
 
     def node(self, el: etree._Element) -> Node:
         tag = el.tag
-        kids = [c for c in el if c.tag.__class__ is str]
+        # (Comments and processing instructions are removed by the parser; the filter is
+        # for anything else that is not an element.)
+        kids = [c for c in el if c.tag.__class__ is str] if len(el) else ()
         n = len(kids)
         node_id: str | None = None
         name: str | None = None
@@ -380,7 +383,7 @@ class _Builder:
                 raise self.err(f"namespaced attribute {key!r} on <{tag}>", el.sourceline)
             else:
                 ports.append((key, value))
-        if tag in catalog.EXPLICIT_TAGS:
+        if tag in _EXPLICIT_TAGS:
             if not node_id:
                 raise self.err(f"<{tag}> without an ID attribute", el.sourceline)
             kind = classify_explicit(tag, node_id)

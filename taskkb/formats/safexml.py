@@ -207,6 +207,7 @@ def _new_parser() -> etree.XMLParser:
         huge_tree=False,
         remove_comments=True,
         remove_pis=True,
+        remove_blank_text=True,  # white space between elements: a third of the parse time
         collect_ids=False,
     )
 
@@ -251,18 +252,23 @@ def parse_xml(
     docinfo = root.getroottree().docinfo
     if docinfo.internalDTD is not None or docinfo.externalDTD is not None:
         raise FormatError("a DOCTYPE (DTD) is not allowed", source, 1)
-    _check_depth(root, source, limits)
+    _check_depth(root, source, limits, raw.count(b"<"))
     return root
 
 
 LIBXML2_MAX_DEPTH = 256  # libxml2's own nesting limit when huge_tree is off
 
 
-def _check_depth(root: etree._Element, source: str, limits: FormatLimits) -> None:
-    """Element nesting and element count within limits (iterative: no recursion)."""
+def _check_depth(root: etree._Element, source: str, limits: FormatLimits,
+                 most: int | None = None) -> None:
+    """Element nesting and element count within limits (iterative: no recursion).
+
+    ``most`` bounds the element count from above (the number of ``<`` in the text)."""
     if limits.max_depth >= LIBXML2_MAX_DEPTH:
         # libxml2 already refused anything deeper (without huge_tree it stops at 256
         # levels): only the count is left to check, at C speed.
+        if most is not None and most <= limits.max_nodes:
+            return  # cannot hold more elements than it has "<"
         count = sum(1 for _ in root.iter())
         if count > limits.max_nodes:
             raise FormatError(
