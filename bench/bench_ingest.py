@@ -20,11 +20,11 @@ What is timed, on the same files (warm page cache: each file is read once before
   migration of the new file) and the word-vector load are timed apart;
 * ``cli`` (``--cli``): ``taskkb --db NEW ingest FILES... --json`` as a subprocess;
 * ``--profile N``: cProfile of an ``ingest`` of the first N files (read in this process,
-  ``jobs=1``: no worker processes), self time grouped by stage
+  ``jobs=0``: no worker processes), self time grouped by stage
   (C functions charged to the stage of their caller), and the inclusive time of the
   pipeline's steps.
 
-``--batch-size 200,1000`` and ``--jobs default,1`` time each combination (``--jobs`` only
+``--batch-size 200,1000`` and ``--jobs default,0`` time each combination (``--jobs`` only
 where ``KnowledgeBase.ingest`` takes it).
 
 Prints markdown tables.
@@ -336,10 +336,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "runs each")
     ap.add_argument("--jobs", "--workers", dest="workers", default="default",
                     help="processes that read and embed (ingest's jobs=, where supported): "
-                    "a list such as default,1")
+                    "a list such as default,0")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
                     help="profile an ingest of the first N files, read in this process "
-                    "(workers=1) so the profiler sees it (0: no profile)")
+                    "(jobs=0) so the profiler sees it (0: no profile)")
     ap.add_argument("--cli", action="store_true", help="also time 'taskkb ingest'")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each parse timing")
     ap.add_argument("--workdir", type=Path, help="where the databases go (default: a temp dir)")
@@ -429,7 +429,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.profile:
             sub = files[: args.profile]
             prof = cProfile.Profile()
-            r = time_ingest(sub, work, results[0][0], profile=prof, workers=1)
+            r = time_ingest(sub, work, results[0][0], profile=prof, workers=0)
             stats = pstats.Stats(prof)
             grouped, total, tops = group_profile(stats)
             print(f"\n## profile: ingest of {len(sub)} files, batch {results[0][0]} "

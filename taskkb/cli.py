@@ -117,9 +117,9 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
               show_default=True, help="Which embeddings to compute and index.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=1000, show_default=True,
               help="Files per transaction (each batch is all or nothing).")
-@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
-              help="Processes that read and embed files [default: one per CPU; 1: no "
-                   "worker processes].")
+@click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
+              help="Worker processes that read and embed files [default: one per CPU, "
+                   "for 1,000 files or more each; 0: none].")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.pass_context
 def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,

@@ -6,8 +6,9 @@ JSON, the SHA-256 of that JSON, the sub-tree IDs the tree uses, and its vector u
 method. This is the CPU-heavy part of an ingest. The main process keeps only what needs the
 database: deduplication, linking sub-trees across files, the writes.
 
-With ``jobs > 1``, chunks of files are prepared in forked worker processes while the main
-process writes the batches already prepared. Only strings, bytes and small dicts come back
+With ``jobs`` workers, chunks of files are prepared in forked worker processes while the
+main process writes the batches already prepared (and prepares chunks itself whenever it
+would otherwise wait). Only strings, bytes and small dicts come back
 from a worker, because pickling :class:`~taskkb.tree.Node` trees costs more than parsing the
 XML again. The main process rebuilds a tree from its canonical JSON only when it needs one:
 to link a sub-tree reference that the knowledge base can resolve, or to re-link the stored
@@ -27,7 +28,6 @@ import json
 import os
 import signal
 import sys
-from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -235,12 +235,14 @@ def _prepare_in_worker(sources: list[Source]) -> PreparedChunk:
 
 def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, EmbeddingMethod],
                  sources: Sequence[Source]) -> int:
-    """How many worker processes to use (0: prepare in this process).
+    """How many worker processes to use beside this one (0: none).
 
-    ``jobs`` is the number of processes preparing files; 1 means no workers. ``None`` is one
-    per CPU, but only with at least :data:`MIN_FILES_PER_WORKER` files for each (forking
-    costs more than it saves on a small ingest). Workers need Linux (fork), methods with
-    ``parallel = True`` and no standard input; else there are none, whatever ``jobs`` says.
+    ``jobs`` is that number; ``None`` is one per CPU, with at least
+    :data:`MIN_FILES_PER_WORKER` files for each (forking costs more than it saves on a small
+    ingest). This process prepares files too, whenever it would otherwise wait for a
+    worker; on 2 CPUs, 2 workers and this process measured fastest (6,450 trees/s against
+    6,120 with one worker; docs/performance.md). Workers need Linux (fork), methods with
+    ``parallel = True`` and no standard input; else there are none.
     """
     if not sys.platform.startswith("linux"):
         return 0
@@ -250,7 +252,7 @@ def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, Embedding
         return 0
     if jobs is None:
         return min(os.cpu_count() or 1, n_files // MIN_FILES_PER_WORKER)
-    return jobs if jobs > 1 else 0
+    return max(0, jobs)
 
 
 def prepared_chunks(
@@ -263,14 +265,14 @@ def prepared_chunks(
 ) -> Iterator[PreparedChunk]:
     """The inputs, prepared, chunk by chunk in input order.
 
-    With workers, ``ahead`` files (a batch: what the consumer takes before it writes) plus two
-    chunks per worker are in flight ahead of the consumer: the workers go on while it
-    writes, and memory stays bounded whatever the number of files.
+    With workers, ``ahead`` files (a batch: what the consumer takes before it writes) and
+    two chunks per worker are in flight ahead of the consumer, so the workers go on while it
+    writes and memory stays bounded whatever the number of files. When the chunk asked for
+    is not ready, this process prepares the next chunk not yet handed out rather than wait:
+    it has a CPU of its own, and one process per CPU, no more, is what runs fastest.
     """
     chunks = [list(sources[i : i + chunk_size]) for i in range(0, len(sources), chunk_size)]
     workers = min(worker_count(jobs, len(sources), methods, sources), len(chunks))
-    if workers < 2 and jobs is None:  # one worker beside an idle writer gains nothing
-        workers = 0
     if workers == 0:
         for chunk in chunks:
             yield prepare_sources(chunk, methods)
@@ -287,18 +289,22 @@ def prepared_chunks(
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
                                initializer=_init_worker, initargs=(os.getpid(),))
     try:
-        pending: deque[Future[PreparedChunk]] = deque()
-        todo = iter(chunks)
-        for chunk in todo:
-            pending.append(pool.submit(_prepare_in_worker, chunk))
-            if len(pending) >= window:
-                break
-        while pending:
-            done = pending.popleft().result()
-            nxt = next(todo, None)
-            if nxt is not None:
-                pending.append(pool.submit(_prepare_in_worker, nxt))
-            yield done
+        slots: dict[int, Future[PreparedChunk] | PreparedChunk] = {}
+        handed = 0  # chunks handed out so far (to a worker, or prepared here)
+        in_flight = 0
+        for i in range(len(chunks)):
+            while handed < len(chunks) and in_flight < window:
+                slots[handed] = pool.submit(_prepare_in_worker, chunks[handed])
+                handed += 1
+                in_flight += 1
+            item = slots.pop(i)
+            if isinstance(item, Future):
+                in_flight -= 1
+                while not item.done() and handed < len(chunks) and len(slots) < 2 * window:
+                    slots[handed] = prepare_sources(chunks[handed], methods)
+                    handed += 1
+                item = item.result()
+            yield item
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         _WORKER_METHODS.clear()

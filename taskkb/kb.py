@@ -254,16 +254,17 @@ class KnowledgeBase:
         Each batch of ``batch_size`` files is one transaction; a bad file is reported and
         skipped. A ``manifest.json`` at the top of an ingested directory (as in the bundled
         corpus) gives each listed file's category and tags (its ``split``); ``category`` and
-        ``tags`` given here win over it. ``jobs`` processes read and embed the files (``None``:
-        one per CPU; 1: all in this process; see :mod:`taskkb.ingestion`).
+        ``tags`` given here win over it. ``jobs`` worker processes read and embed the files
+        beside this one (``None``: one per CPU for a large ingest; 0: none; see
+        :mod:`taskkb.ingestion`).
         """
         from taskkb.ingestion import DEFAULT_CHUNK, prepared_chunks
         from taskkb.sources import expand
 
         if batch_size < 1:
             raise TaskKBError("batch size must be at least 1")
-        if jobs is not None and jobs < 1:
-            raise TaskKBError("jobs must be at least 1")
+        if jobs is not None and jobs < 0:
+            raise TaskKBError("jobs must be 0 (no worker processes) or more")
         inputs = list(inputs)
         labels = _manifest_labels(inputs)
         sources = list(expand(inputs))

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from test_kb import tree_xml, write_library
 
-from taskkb.ingestion import prepared_chunks, worker_count
+from taskkb.ingestion import prepare_sources, prepared_chunks, worker_count
 from taskkb.kb import KnowledgeBase
 from taskkb.methods import get_method
 from taskkb.sources import Source, expand
@@ -71,7 +71,7 @@ def test_workers_store_exactly_what_one_process_stores(db_url: str, tmp_path: Pa
     lib = mixed_library(tmp_path / "in")
     methods = ("word", "typed")
     with KnowledgeBase(tmp_path / "serial.sqlite", index_dir=tmp_path / "i1") as serial:
-        r1 = serial.ingest([str(lib)], methods=methods, batch_size=7, jobs=1)
+        r1 = serial.ingest([str(lib)], methods=methods, batch_size=7, jobs=0)
         want = snapshot(serial, methods)
     with KnowledgeBase(db_url, index_dir=tmp_path / "i2") as kb:
         r2 = kb.ingest([str(lib)], methods=methods, batch_size=7, jobs=2)
@@ -93,7 +93,7 @@ def test_workers_on_the_real_corpora_match_one_process(tmp_path: Path):
     if not CORPORA.is_dir():
         pytest.skip(f"corpora not found at {CORPORA}")
     with KnowledgeBase(tmp_path / "a.sqlite", index_dir=tmp_path / "i1") as serial:
-        r1 = serial.ingest([str(CORPORA)], jobs=1, batch_size=50)
+        r1 = serial.ingest([str(CORPORA)], jobs=0, batch_size=50)
         want = snapshot(serial)
     with KnowledgeBase(tmp_path / "b.sqlite", index_dir=tmp_path / "i2") as kb:
         r2 = kb.ingest([str(CORPORA)], jobs=2, batch_size=50)
@@ -107,23 +107,34 @@ def test_chunks_come_back_in_input_order_with_the_same_content(tmp_path: Path):
     write_library(tmp_path, 40, seed=12)
     sources = list(expand([str(tmp_path)]))
     methods = {"word": get_method("word")}
-    one = [f for c in prepared_chunks(sources, methods, jobs=1, chunk_size=6) for f in c.files]
+    one = [f for c in prepared_chunks(sources, methods, jobs=0, chunk_size=6) for f in c.files]
     two = [f for c in prepared_chunks(sources, methods, jobs=2, chunk_size=6) for f in c.files]
     assert [f.name for f in two] == [s.name for s in sources] == [f.name for f in one]
     for a, b in zip(one, two, strict=True):
-        assert b.trees[0].tree is None and a.trees[0].tree is not None  # not sent back
         assert [(t.canonical_json, t.content_hash, t.refs, t.vectors) for t in a.trees] == [
             (t.canonical_json, t.content_hash, t.refs, t.vectors) for t in b.trees]
-        assert b.trees[0].get_tree() == a.trees[0].tree  # rebuilt from the canonical JSON
+        assert b.trees[0].get_tree() == a.trees[0].tree
+
+
+def test_a_worker_sends_no_tree_and_the_tree_is_rebuilt_from_its_json(tmp_path: Path):
+    write_library(tmp_path, 3, seed=15)
+    sources = list(expand([str(tmp_path)]))
+    methods = {"word": get_method("word")}
+    kept = prepare_sources(sources, methods).files
+    sent = prepare_sources(sources, methods, keep_trees=False).files  # as a worker does
+    for a, b in zip(kept, sent, strict=True):
+        assert a.trees[0].tree is not None and b.trees[0].tree is None
+        assert b.trees[0].get_tree() == a.trees[0].tree
+        assert b.trees[0].get_tree().content_hash == a.trees[0].content_hash
 
 
 def test_when_workers_are_used(tmp_path: Path):
     word = {"word": get_method("word")}
     files = [Source(f"f{i}.xml", f"f{i}.xml") for i in range(10)]
-    assert worker_count(1, 10, word, files) == 0
+    assert worker_count(0, 10, word, files) == 0
     assert worker_count(3, 10, word, files) == 3  # asked for: used, however few the files
     assert worker_count(None, 10, word, files) == 0  # by default only for large ingests
-    assert worker_count(None, 10**6, word, files) == min(os.cpu_count() or 1, 1000)
+    assert worker_count(None, 10**6, word, files) == (os.cpu_count() or 1)
     assert worker_count(2, 10, word, [*files, Source("-", None)]) == 0  # stdin: this process
 
     class Threaded:  # a method that does not say it may run in a forked process
