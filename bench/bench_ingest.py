@@ -274,14 +274,14 @@ def _short(func: tuple) -> str:
 
 
 STEPS: tuple[tuple[str, str, str], ...] = (
-    ("KnowledgeBase._read / _read_source (bounded read + read_text)", "taskkb/kb.py",
-     "_read|_read_source"),
+    ("ingestion.read_source (bounded read + read_text)", "taskkb/ingestion.py", "read_source"),
     ("  safexml.parse_xml (lxml parse + checks)", "taskkb/formats/safexml.py", "parse_xml"),
-    ("KnowledgeBase._resolve (sub-trees)", "taskkb/kb.py", "_resolve"),
-    ("TaskRecord.from_tree (canonical JSON + hash)", "taskkb/store.py", "from_tree"),
+    ("ingestion.prepare_trees (canonical JSON + hash + vectors)", "taskkb/ingestion.py",
+     "prepare_trees"),
+    ("  WordMethod.embed", "taskkb/methods/word.py", "embed"),
+    ("KnowledgeBase._link_batch (sub-trees)", "taskkb/kb.py", "_link_batch"),
     ("Transaction.add_tasks (dedup plan + INSERT)", "taskkb/store.py", "add_tasks"),
     ("Transaction.prune_source(s)", "taskkb/store.py", "prune_source|prune_sources"),
-    ("WordMethod.embed", "taskkb/methods/word.py", "embed"),
     ("Transaction.put_vectors", "taskkb/store.py", "put_vectors"),
     ("Transaction.set_refs_many", "taskkb/store.py", "set_refs_many"),
     ("KnowledgeBase._update_dependents", "taskkb/kb.py", "_update_dependents"),

@@ -755,14 +755,26 @@ def rank_hits(
 def _manifest_labels(inputs: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Category and tags per file from a ``manifest.json`` at the top of an input directory."""
     labels: dict[str, dict[str, Any]] = {}
+    found: dict[Path, Path | None] = {}  # directory -> the manifest that covers it
+    read: set[Path] = set()
+
+    def manifest_for(directory: Path) -> Path | None:
+        if directory not in found:
+            candidate = directory / MANIFEST_NAME
+            if candidate.is_file():
+                found[directory] = candidate
+            else:
+                parent = directory.parent
+                found[directory] = None if parent == directory else manifest_for(parent)
+        return found[directory]
+
     for item in inputs:
         top = Path(item)
-        for base in (top, *top.parents):
-            manifest = base / MANIFEST_NAME
-            if manifest.is_file():
-                break
-        else:
+        manifest = manifest_for(top if top.is_dir() else top.parent)
+        if manifest is None or manifest in read:
             continue
+        read.add(manifest)
+        base = manifest.parent
         try:
             data = json.loads(manifest.read_text(encoding="utf-8"))
             entries = data["files"] if isinstance(data, dict) else data

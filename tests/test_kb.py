@@ -287,6 +287,19 @@ def test_bundled_corpus_manifest_gives_categories(tmp_path: Path):
         assert {a.category for a in answers} == {"cooking"}
 
 
+def test_manifest_labels_files_and_globs_given_one_by_one(tmp_path: Path):
+    corpus = Path(__file__).resolve().parents[1] / "corpus"
+    files = sorted((corpus / "test").rglob("*.xml"))[:4]
+    with KnowledgeBase(tmp_path / "kb.sqlite") as kb:
+        kb.ingest([*map(str, files), str(corpus / "train" / "welding" / "w0[12]*.xml")])
+        got = {t.tree_id: (t.category, t.tags) for t in kb.store.find_tasks()}
+    entries = json.loads((corpus / "manifest.json").read_text())["files"]
+    want = {e["tree_id"]: (e["category"], (e["split"],)) for e in entries
+            if corpus / e["path"] in files or (e["path"].startswith("train/welding/w0")
+            and e["path"][15:17] in ("01", "02"))}
+    assert len(want) == 6 and got == want
+
+
 def test_json_summary_shape_via_cli(tmp_path: Path):
     write_library(tmp_path / "lib", 3)
     (tmp_path / "lib" / "bad.xml").write_text("nope")
