@@ -280,6 +280,7 @@ def prepared_chunks(
 
     import multiprocessing
     from concurrent.futures import Future, ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     for method in methods.values():  # load models once, before forking
         method.embed([])
@@ -303,7 +304,14 @@ def prepared_chunks(
                 while not item.done() and handed < len(chunks) and len(slots) < 2 * window:
                     slots[handed] = prepare_sources(chunks[handed], methods)
                     handed += 1
-                item = item.result()
+                try:
+                    item = item.result()
+                except BrokenProcessPool:
+                    raise TaskKBError(
+                        "an ingest worker process died (killed, or out of memory); every "
+                        "batch committed so far is kept: run the same command again, or "
+                        "with --jobs 0"
+                    ) from None
             yield item
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -273,7 +273,9 @@ class KnowledgeBase:
         chunks = prepared_chunks(sources, self._method_map(methods), jobs=jobs,
                                  chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size)
         files = ((got, chunk.models) for chunk in chunks for got in chunk.files)
-        with _collector_paused() as between_batches:
+        # closing(): the worker processes end with the last batch, not when the generator
+        # is garbage-collected (and at once on an error).
+        with contextlib.closing(chunks), _collector_paused() as between_batches:
             for start in range(0, len(sources), batch_size):
                 chunk_sources = sources[start : start + batch_size]
                 pending: list[_Pending] = []

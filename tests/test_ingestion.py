@@ -219,3 +219,27 @@ def test_ctrl_c_stops_a_parallel_cli_ingest_in_one_line(tmp_path: Path):
     with KnowledgeBase(db, index_dir=tmp_path / "index") as kb:  # what was committed is whole
         model = kb.store.get_or_create_model(kb.method("word").identity)
         assert kb.store.embedding_stats("word", model.id).count == kb.count()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are Linux-only")
+def test_a_worker_that_dies_fails_the_ingest_in_one_line_and_a_rerun_finishes(tmp_path: Path):
+    write_library(tmp_path / "lib", 800, seed=16)
+    db = tmp_path / "kb.sqlite"
+    args = [sys.executable, "-m", "taskkb.cli", "--db", str(db), "ingest", str(tmp_path / "lib"),
+            "--batch-size", "2", "--jobs", "2"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    workers: list[int] = []
+    while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        workers = _children(proc.pid)
+    assert len(workers) == 2
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert err.strip().count("\n") == 0 and "worker process died" in err, err
+    assert "Traceback" not in err
+    done = subprocess.run([*args[:-2], "--jobs", "0", "--json"], capture_output=True,
+                          text=True, timeout=300, check=True)
+    with KnowledgeBase(db, index_dir=tmp_path / "index") as kb:
+        assert kb.count() == 800, done.stdout
