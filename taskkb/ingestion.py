@@ -28,6 +28,7 @@ import json
 import os
 import signal
 import sys
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -128,8 +129,8 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
             doc = read_text(data, source=source.name)
         else:
             data = read_bounded(source.path, DEFAULT_LIMITS)
-            name = source.name.lower()
-            fmt = "xml" if name.endswith(".xml") else "json" if name.endswith(".json") else None
+            suffix = os.path.splitext(source.name)[1].lower()  # as Path.suffix: ".xml" has none
+            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
             doc = read_text(data, source=source.name, fmt=fmt,
                             base_dir=os.path.dirname(source.path) or ".")
     except TaskKBError as exc:
@@ -202,28 +203,43 @@ def prepare_sources(
 # --------------------------------------------------------------------------------------
 # Worker processes
 
-_WORKER_METHODS: dict[str, Any] = {}  # set in the parent before forking; read by workers
+_WORKER_METHODS: dict[str, Any] = {}  # a worker's methods, set by its initializer
 
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+_WATCH_PARENT_S = 0.5
 
 
-def _init_worker(parent: int) -> None:
-    """Worker initializer.
+def _init_worker(parent: int, methods: Mapping[str, EmbeddingMethod]) -> None:
+    """Worker initializer (``methods`` arrive through fork, not pickling).
 
     * The worker dies with the ingest: killed (``kill -9``) or crashed, the main process
       cannot stop its pool, and a worker waiting for work would wait forever. The kernel
-      sends it SIGKILL when its parent goes (``PR_SET_PDEATHSIG``).
+      sends it SIGKILL when its parent goes (``PR_SET_PDEATHSIG``); where that is refused
+      (a seccomp sandbox), a thread watches the parent instead.
     * Ctrl-C is the main process's to handle (it stops the pool and reports).
     * Workers yield the CPU to the main process, whose writes are the critical path.
     """
     import ctypes
 
-    libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    _WORKER_METHODS.clear()
+    _WORKER_METHODS.update(methods)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        watched_by_kernel = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        watched_by_kernel = False
     if os.getppid() != parent:  # the parent went before the line above: go too
         os._exit(1)
+    if not watched_by_kernel:
+        import threading
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(_WATCH_PARENT_S)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="taskkb-parent-watch", daemon=True).start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)
@@ -233,11 +249,19 @@ def _prepare_in_worker(sources: list[Source]) -> PreparedChunk:
     return prepare_sources(sources, _WORKER_METHODS, keep_trees=False)
 
 
+def _usable_cpus() -> int:
+    """CPUs this process may run on (its affinity), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, EmbeddingMethod],
                  sources: Sequence[Source]) -> int:
     """How many worker processes to use beside this one (0: none).
 
-    ``jobs`` is that number; ``None`` is one per CPU, with at least
+    ``jobs`` is that number; ``None`` is one per usable CPU, with at least
     :data:`MIN_FILES_PER_WORKER` files for each (forking costs more than it saves on a small
     ingest). This process prepares files too, whenever it would otherwise wait for a
     worker; on 2 CPUs, 2 workers and this process measured fastest (6,450 trees/s against
@@ -251,7 +275,7 @@ def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, Embedding
     if any(s.path is None for s in sources):
         return 0
     if jobs is None:
-        return min(os.cpu_count() or 1, n_files // MIN_FILES_PER_WORKER)
+        return min(_usable_cpus(), n_files // MIN_FILES_PER_WORKER)
     return max(0, jobs)
 
 
@@ -271,12 +295,16 @@ def prepared_chunks(
     is not ready, this process prepares the next chunk not yet handed out rather than wait:
     it has a CPU of its own, and one process per CPU, no more, is what runs fastest.
     """
-    chunks = [list(sources[i : i + chunk_size]) for i in range(0, len(sources), chunk_size)]
-    workers = min(worker_count(jobs, len(sources), methods, sources), len(chunks))
+    workers = worker_count(jobs, len(sources), methods, sources)
     if workers == 0:
-        for chunk in chunks:
-            yield prepare_sources(chunk, methods)
+        # In this process alone, a chunk is a whole batch, as the embedding batch always was
+        # (the sentence encoder's last bits depend on what else is in its batch).
+        size = max(chunk_size, ahead)
+        for start in range(0, len(sources), size):
+            yield prepare_sources(sources[start : start + size], methods)
         return
+    chunks = [list(sources[i : i + chunk_size]) for i in range(0, len(sources), chunk_size)]
+    workers = min(workers, len(chunks))
 
     import multiprocessing
     from concurrent.futures import Future, ProcessPoolExecutor
@@ -284,38 +312,32 @@ def prepared_chunks(
 
     for method in methods.values():  # load models once, before forking
         method.embed([])
-    _WORKER_METHODS.clear()
-    _WORKER_METHODS.update(methods)
-    window = -(-2 * ahead // chunk_size) + 2 * workers
+    # In flight: one batch and two chunks per worker; chunks prepared here count too.
+    window = -(-ahead // chunk_size) + 2 * workers
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
-                               initializer=_init_worker, initargs=(os.getpid(),))
+                               initializer=_init_worker,
+                               initargs=(os.getpid(), dict(methods)))
     try:
         slots: dict[int, Future[PreparedChunk] | PreparedChunk] = {}
         handed = 0  # chunks handed out so far (to a worker, or prepared here)
-        in_flight = 0
         for i in range(len(chunks)):
-            while handed < len(chunks) and in_flight < window:
+            while handed < len(chunks) and len(slots) < window:
                 slots[handed] = pool.submit(_prepare_in_worker, chunks[handed])
                 handed += 1
-                in_flight += 1
             item = slots.pop(i)
             if isinstance(item, Future):
-                in_flight -= 1
-                while not item.done() and handed < len(chunks) and len(slots) < 2 * window:
+                while not item.done() and handed < len(chunks) and len(slots) < window:
                     slots[handed] = prepare_sources(chunks[handed], methods)
                     handed += 1
-                try:
-                    item = item.result()
-                except BrokenProcessPool:
-                    raise TaskKBError(
-                        "an ingest worker process died (killed, or out of memory); every "
-                        "batch committed so far is kept: run the same command again, or "
-                        "with --jobs 0"
-                    ) from None
+                item = item.result()
             yield item
+    except BrokenProcessPool:
+        raise TaskKBError(
+            "an ingest worker process died (killed, or out of memory); every batch "
+            "committed so far is kept: run the same command again, or with --jobs 0"
+        ) from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        _WORKER_METHODS.clear()
 
 
 __all__ = [

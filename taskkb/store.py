@@ -668,17 +668,21 @@ def _memoized(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
     """``convert`` with its results kept for the values of one bulk insert, which repeat
     (the batch's time stamps, a file's tags, the same small metadata object).
 
-    The key keeps each value's type beside it, so ``True``, ``1`` and ``1.0`` (equal, and
-    hashing alike) are not mixed up; a value that cannot be hashed is converted each time.
+    The key keeps the type of every value, at every depth, beside it, and floats by their
+    exact bits: ``True``, ``1``, ``1.0`` and ``0.0``, ``-0.0`` (equal, and hashing alike)
+    are not mixed up. A value that cannot be hashed is converted each time.
     """
     seen: dict[Any, Any] = {}
 
     def key_of(value: Any) -> Any:
-        if isinstance(value, dict):
-            return (dict, tuple((k, type(v), v) for k, v in value.items()))
-        if isinstance(value, list | tuple):
-            return (type(value), tuple((type(v), v) for v in value))
-        return (type(value), value)
+        kind = type(value)
+        if kind is dict:
+            return (dict, tuple((type(k), k, key_of(v)) for k, v in value.items()))
+        if kind is list or kind is tuple:
+            return (kind, tuple(key_of(v) for v in value))
+        if kind is float:
+            return (float, value.hex())
+        return (kind, value)
 
     def converted(value: Any) -> Any:
         try:

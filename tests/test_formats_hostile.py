@@ -245,6 +245,32 @@ def test_fifo_is_not_opened(tmp_path: Path) -> None:
         read_file(fifo)
 
 
+def test_a_fifo_with_a_waiting_writer_and_a_socket_are_not_opened(tmp_path: Path) -> None:
+    """Opening a FIFO would release a writer blocked in open(); a socket cannot be opened."""
+    import socket
+    import threading
+
+    fifo = tmp_path / "pipe.xml"
+    os.mkfifo(fifo)
+    opened = threading.Event()
+
+    def writer() -> None:
+        fd = os.open(fifo, os.O_WRONLY)  # blocks until someone opens the FIFO to read
+        opened.set()
+        os.close(fd)
+
+    threading.Thread(target=writer, daemon=True).start()
+    with pytest.raises(FormatError, match="not a regular file"):
+        read_file(fifo)
+    assert not opened.wait(0.3), "the reader opened the FIFO"
+    os.close(os.open(fifo, os.O_RDONLY | os.O_NONBLOCK))  # let the writer go
+    sock_path = tmp_path / "s.xml"
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.bind(str(sock_path))
+        with pytest.raises(FormatError, match="not a regular file"):
+            read_file(sock_path)
+
+
 def test_str_input_with_a_foreign_declaration_is_read_as_text() -> None:
     text = '<?xml version="1.0" encoding="ISO-8859-1"?>' + TREE.replace("<A/>", '<A s="é"/>')
     assert read_text(text).trees[0].root.children[0].port("s") == "é"

@@ -298,6 +298,13 @@ def test_resolve_subtrees_mapping_input_and_default_library() -> None:
         ('<BehaviorTree ID="T"><A/></BehaviorTree>\n<BehaviorTree ID="T"><B/></BehaviorTree>',
          "tree ID 'T' is defined twice (first at e.xml:2)", 3),
         ("<TreeNodesModel/>", "no <BehaviorTree> in the file", 1),
+        # The element's own name is judged before its attributes.
+        ('<BehaviorTree ID="T">\n<Sequence><n:Foo xmlns:n="urn:x" n:bar="1"/></Sequence>'
+         "</BehaviorTree>", "namespaced element <{urn:x}Foo> is not a behavior-tree node", 3),
+        ('<BehaviorTree ID="T">\n<Sequence><include xmlns:n="urn:x" n:path="a"/></Sequence>'
+         "</BehaviorTree>", "<include> cannot appear inside a tree", 3),
+        ('<BehaviorTree ID="T">\n<A xmlns:n="urn:x" n:bar="1"/></BehaviorTree>',
+         "namespaced attribute '{urn:x}bar' on <A>", 3),
     ],
 )
 def test_structure_errors_name_file_line_and_reason(body: str, message: str, line: int) -> None:

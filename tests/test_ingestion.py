@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from test_kb import tree_xml, write_library
 
+from taskkb.formats import read_text, write_json
 from taskkb.ingestion import prepare_sources, prepared_chunks, worker_count
 from taskkb.kb import KnowledgeBase
 from taskkb.methods import get_method
@@ -243,3 +244,16 @@ def test_a_worker_that_dies_fails_the_ingest_in_one_line_and_a_rerun_finishes(tm
                           text=True, timeout=300, check=True)
     with KnowledgeBase(db, index_dir=tmp_path / "index") as kb:
         assert kb.count() == 800, done.stdout
+
+
+def test_a_file_named_only_by_its_suffix_is_sniffed_as_before(tmp_path: Path):
+    """``.xml`` is a hidden name with no suffix (as Path.suffix says), so its content decides;
+    ``x.XML`` is XML whatever its case."""
+    (tmp_path / "lib").mkdir()
+    tree = read_text(tree_xml("Hidden", ["OpenDoor"]), fmt="xml").trees[0]
+    (tmp_path / "lib" / ".xml").write_text(write_json(tree))
+    (tmp_path / "lib" / "x.XML").write_text(tree_xml("Loud", ["CloseDoor"]))
+    sources = [Source(str(p), str(p)) for p in sorted((tmp_path / "lib").iterdir())]
+    got = prepare_sources(sources, {"word": get_method("word")}).files
+    assert [(f.error, f.format, [t.tree_id for t in f.trees]) for f in got] == [
+        (None, "json", ["Hidden"]), (None, "btcpp-xml", ["Loud"])]

@@ -710,7 +710,8 @@ def test_installed_wheel_migrates_a_new_store(tmp_path: Path) -> None:
 
 
 def test_bulk_insert_memo_keeps_values_of_equal_hash_apart() -> None:
-    """The bulk insert converts repeated values once; True, 1 and 1.0 must stay themselves."""
+    """The bulk insert converts repeated values once; True, 1, 1.0 and 0.0, -0.0 (equal, and
+    hashing alike) must stay themselves, at any depth."""
     import json as _json
 
     from taskkb.store import _memoized
@@ -723,7 +724,12 @@ def test_bulk_insert_memo_keeps_values_of_equal_hash_apart() -> None:
 
     convert = _memoized(dumps)
     values = [{"main": True}, {"main": 1}, {"main": 1.0}, {"main": True}, ["a"], ("a",),
-              {"n": [1, 2]}, {"n": [1, 2]}, {"a": 1, "b": 2}, {"b": 2, "a": 1}]
+              {"n": [1, 2]}, {"n": [1, 2]}, {"a": 1, "b": 2}, {"b": 2, "a": 1},
+              {"x": 0.0}, {"x": -0.0}, [(1,)], [(True,)], {True: 1}, {1: 1}]
     assert [convert(v) for v in values] == [_json.dumps(v) for v in values]
-    # Repeats were served from the memo; the unhashable one was converted each time.
-    assert len(calls) == len(values) - 1
+    # The second {"main": True} and the second {"n": [1, 2]} came from the memo.
+    assert len(calls) == len(values) - 2
+    calls.clear()
+    with pytest.raises(TypeError):  # unhashable inside: handed on (json refuses a set)
+        convert({"s": {1, 2}})
+    assert len(calls) == 1

@@ -371,6 +371,9 @@ class _Builder:
         # for anything else that is not an element.)
         kids = [c for c in el if c.tag.__class__ is str] if len(el) else ()
         n = len(kids)
+        explicit = tag in _EXPLICIT_TAGS
+        if not explicit:  # first, as before: a namespaced or structural tag is the error
+            kind = self.kinds.get((tag, n > 0)) or self._classify(el, tag, n > 0)
         node_id: str | None = None
         name: str | None = None
         ports: list[tuple[str, str]] = []
@@ -383,12 +386,11 @@ class _Builder:
                 raise self.err(f"namespaced attribute {key!r} on <{tag}>", el.sourceline)
             else:
                 ports.append((key, value))
-        if tag in _EXPLICIT_TAGS:
+        if explicit:
             if not node_id:
                 raise self.err(f"<{tag}> without an ID attribute", el.sourceline)
             kind = classify_explicit(tag, node_id)
         else:
-            kind = self.kinds.get((tag, n > 0)) or self._classify(el, tag, n > 0)
             node_id = tag
             if kind is Kind.SUBTREE and tag == self.tree_id and tag not in self.model:
                 kind = Kind.ACTION  # <X/> inside the tree X: an action, not recursion

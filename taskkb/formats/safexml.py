@@ -60,19 +60,22 @@ def _line_of(data: bytes, offset: int) -> int:
 def read_bounded(path: str | os.PathLike[str], limits: FormatLimits = DEFAULT_LIMITS) -> bytes:
     """The bytes of a regular file of at most ``limits.max_bytes`` bytes, else FormatError.
 
-    One ``open`` (non-blocking, so that a FIFO cannot hang it), ``fstat`` on what was opened,
-    and plain ``os.read`` calls: no Python file object per file.
+    Anything but a regular file is refused before it is opened (opening a FIFO, a socket or
+    a terminal has effects of its own). The file is then opened non-blocking and checked
+    again on what was opened, and read with plain ``os.read`` calls: no Python file object.
     """
     source = str(path)
     try:
-        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | _O_CLOEXEC)
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise FormatError("not a regular file", source)
+        fd = os.open(path, os.O_RDONLY | _O_NONBLOCK | _O_NOCTTY | _O_CLOEXEC)
     except FileNotFoundError:
         raise FormatError("no such file", source) from None
     except OSError as exc:
         raise FormatError(f"cannot read: {exc.strerror or exc}", source) from None
     try:
         st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
+        if not stat.S_ISREG(st.st_mode):  # replaced between the two looks
             raise FormatError("not a regular file", source)
         if st.st_size > limits.max_bytes:
             raise FormatError(
@@ -215,6 +218,7 @@ def _new_parser() -> etree.XMLParser:
 _READ_ON = 65536
 _O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
 _O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+_O_NOCTTY = getattr(os, "O_NOCTTY", 0)
 _LXML_LOCATION = re.compile(r",\s*line \d+, column \d+\s*$")
 
 

@@ -77,7 +77,10 @@ def leaf_terms(
     terms: list[tuple[tuple[str, ...], float]] = []
     stack: list[tuple[Node, float]] = [(node, 1.0)]
     words = rule.words
-    factors = _decay_table(decay)
+    try:
+        factors = _decay_table(decay)
+    except (ZeroDivisionError, OverflowError):  # a degenerate decay: as many as are needed
+        factors = ()
     pass_through = _PASS_THROUGH
     while stack:
         current, weight = stack.pop()
