@@ -124,6 +124,12 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
 
     has_path = source.path is not None
     try:
+        source.name.encode("utf-8")
+    except UnicodeEncodeError:  # a byte name from the file system that is not UTF-8
+        shown = source.name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+        return PreparedFile(shown, has_path, error=f"{shown}: the file name is not valid "
+                            "UTF-8 (it could not be stored or shown): rename the file"), []
+    try:
         if source.path is None:
             data = read_stdin(DEFAULT_LIMITS.max_bytes)
             doc = read_text(data, source=source.name)

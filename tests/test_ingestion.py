@@ -257,3 +257,25 @@ def test_a_file_named_only_by_its_suffix_is_sniffed_as_before(tmp_path: Path):
     got = prepare_sources(sources, {"word": get_method("word")}).files
     assert [(f.error, f.format, [t.tree_id for t in f.trees]) for f in got] == [
         (None, "json", ["Hidden"]), (None, "btcpp-xml", ["Loud"])]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="byte file names")
+def test_a_non_utf8_file_name_and_a_lone_surrogate_are_rejected_files(tmp_path: Path):
+    """Neither can be hashed or stored; each is one rejected file, and the rest goes in."""
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    tree = read_text(tree_xml("Fine", ["OpenDoor", "CloseDoor"]), fmt="xml").trees[0]
+    (lib / "surrogate.json").write_text(write_json(tree).replace('"OpenDoor"', '"Op\\ud800en"'))
+    with open(os.path.join(os.fsencode(lib), b"bad\xffname.xml"), "wb") as fh:
+        fh.write(tree_xml("Bytes", ["GraspCup"]).encode())
+    (lib / "good.xml").write_text(tree_xml("Good", ["PourWater"]))
+    with KnowledgeBase(tmp_path / "kb.sqlite", index_dir=tmp_path / "index") as kb:
+        report = kb.ingest([str(lib)], jobs=0)
+        assert report.stored == 1 and kb.count() == 1
+    reasons = sorted(r["reason"] for r in report.rejected)
+    assert len(reasons) == 2
+    assert "bad\\xffname.xml: the file name is not valid UTF-8" in reasons[0]
+    assert "surrogate.json: a lone surrogate (\\ud800)" in reasons[1]
+    for r in report.rejected:  # printable: what the command line shows
+        r["file"].encode("utf-8")
+        r["reason"].encode("utf-8")

@@ -62,6 +62,26 @@ def _tree(data: Any, source: str, limits: FormatLimits, where: str) -> Tree:
     return tree
 
 
+def _refuse_lone_surrogates(data: object, source: str) -> None:
+    """A ``\\ud800`` escape makes a string that is not Unicode text: nothing downstream can
+    encode it (hash, database), so the file is refused here."""
+    stack = [data]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError as exc:
+                bad = f"\\u{ord(item[exc.start]):04x}"
+                raise FormatError(f"a lone surrogate ({bad}) in a string: not Unicode text",
+                                  source) from None
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+
+
 def read_json(
     text: str | bytes, source: str = "<text>", *, limits: FormatLimits = DEFAULT_LIMITS
 ) -> Document:
@@ -83,6 +103,8 @@ def read_json(
         raise FormatError(f"malformed JSON: {exc}", source) from None
     except RecursionError:
         raise FormatError("JSON nested too deeply", source) from None
+    if "\\u" in body:  # only an escape can spell a lone surrogate in valid UTF-8 text
+        _refuse_lone_surrogates(data, source)
     _check_shape(data, source, limits)
     main: str | None = None
     if isinstance(data, Mapping) and "trees" in data and "root" not in data:
