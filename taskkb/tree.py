@@ -37,16 +37,18 @@ class Kind(StrEnum):
 
     @property
     def is_leaf_kind(self) -> bool:
-        """Actions and conditions: the execution nodes."""
-        return self in (Kind.ACTION, Kind.CONDITION)
+        """Actions and conditions: the execution nodes (:data:`LEAF_KINDS`)."""
+        return self in LEAF_KINDS
 
     @property
     def is_composite(self) -> bool:
-        """Control-flow nodes with any number of ordered children."""
-        return self in (Kind.SEQUENCE, Kind.FALLBACK, Kind.PARALLEL, Kind.CONTROL)
+        """Control-flow nodes with any number of ordered children (:data:`COMPOSITE_KINDS`)."""
+        return self in COMPOSITE_KINDS
 
 
-_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
+# The two groups as sets, for hot loops that test many nodes (no property call).
+LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
+COMPOSITE_KINDS = frozenset({Kind.SEQUENCE, Kind.FALLBACK, Kind.PARALLEL, Kind.CONTROL})
 
 
 class TreeError(ValueError):
@@ -115,7 +117,7 @@ class Node:
             children = tuple(children)
             object.__setattr__(self, "children", children)
         if children:
-            if kind in _LEAF_KINDS:
+            if kind in LEAF_KINDS:
                 raise TreeError(f"{kind.value} node {self.id!r} cannot have children")
             if len(children) > 1 and kind is Kind.DECORATOR:
                 raise TreeError(f"decorator {self.id!r} has {len(children)} children, not one")

@@ -21,7 +21,7 @@ from taskkb import catalog
 from taskkb.errors import FormatError
 from taskkb.formats import DEFAULT_LIMITS, Document, FormatLimits
 from taskkb.formats.safexml import parse_xml, read_bounded
-from taskkb.tree import Kind, Node, Tree, built_node
+from taskkb.tree import COMPOSITE_KINDS, LEAF_KINDS, Kind, Node, Tree, built_node
 
 # Tags of <TreeNodesModel> entries and of explicit-form nodes, with the kind they give.
 MODEL_TAGS: dict[str, Kind] = {
@@ -342,8 +342,6 @@ def _include(el: etree._Element, f: _File, base_dir: str | None, state: _State,
 
 
 _EXPLICIT_TAGS = catalog.EXPLICIT_TAGS
-_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION})
-_COMPOSITE_KINDS = frozenset(k for k in Kind if k.is_composite)
 
 
 @dataclass
@@ -395,7 +393,7 @@ class _Builder:
             if kind is Kind.SUBTREE and tag == self.tree_id and tag not in self.model:
                 kind = Kind.ACTION  # <X/> inside the tree X: an action, not recursion
         if n:
-            if kind in _LEAF_KINDS:
+            if kind in LEAF_KINDS:
                 raise self.err(
                     f"{kind.value.lower()} {node_id!r} cannot have children (it has {n})",
                     el.sourceline,
@@ -416,7 +414,7 @@ class _Builder:
                     f"decorator {node_id!r} must have exactly one child (it has 0)",
                     el.sourceline,
                 )
-            if kind in _COMPOSITE_KINDS:
+            if kind in COMPOSITE_KINDS:
                 raise self.err(f"control node {node_id!r} has no children", el.sourceline)
             if kind is Kind.SUBTREE:
                 self.has_refs = True

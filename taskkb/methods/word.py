@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
 from taskkb.text import DEFAULT_RULE, TextRule
-from taskkb.tree import Kind, Node, Path, parse_path
+from taskkb.tree import LEAF_KINDS, Kind, Node, Path, parse_path
 
 if TYPE_CHECKING:
     import numpy as np
@@ -100,7 +100,7 @@ def leaf_terms(
     return terms
 
 
-_WORD_LEAF_KINDS = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
+_WORD_LEAF_KINDS = LEAF_KINDS | {Kind.SUBTREE}  # is_word_leaf for a node without children
 _PASS_THROUGH = frozenset({Kind.DECORATOR, Kind.SUBTREE})
 
 
