@@ -118,7 +118,7 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
 
     Each tree comes with whether it may hold ``SubTree`` nodes (else its references need
     no walk)."""
-    from taskkb.formats import DEFAULT_LIMITS, read_text
+    from taskkb.formats import DEFAULT_LIMITS, format_of, read_text
     from taskkb.formats.safexml import read_bounded
     from taskkb.sources import read_stdin
 
@@ -135,9 +135,7 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
             doc = read_text(data, source=source.name)
         else:
             data = read_bounded(source.path, DEFAULT_LIMITS)
-            suffix = os.path.splitext(source.name)[1].lower()  # as Path.suffix: ".xml" has none
-            fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
-            doc = read_text(data, source=source.name, fmt=fmt,
+            doc = read_text(data, source=source.name, fmt=format_of(source.name),
                             base_dir=os.path.dirname(source.path) or ".")
     except TaskKBError as exc:
         return PreparedFile(source.name, has_path, error=str(exc)), []

@@ -113,6 +113,14 @@ def _limits(limits: FormatLimits | None) -> FormatLimits:
     return DEFAULT_LIMITS if limits is None else limits
 
 
+def format_of(path: str | os.PathLike[str]) -> str | None:
+    """``"xml"`` for a ``.xml`` name, ``"json"`` for ``.json`` (any case), else ``None``
+    (sniff the content). As :attr:`pathlib.Path.suffix`: a name that is only ``.xml`` has
+    no suffix."""
+    suffix = os.path.splitext(os.fspath(path))[1].lower()
+    return "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
+
+
 def read_file(path: str | os.PathLike[str], limits: FormatLimits | None = None) -> Document:
     """Read a ``.xml`` (BehaviorTree.CPP) or ``.json`` (canonical) file; other names are
     sniffed. Raises :class:`FormatError` naming the file, the line and the reason."""
@@ -121,9 +129,7 @@ def read_file(path: str | os.PathLike[str], limits: FormatLimits | None = None) 
     lim = _limits(limits)
     p = Path(path)
     data = safexml.read_bounded(p, lim)
-    suffix = p.suffix.lower()
-    fmt = "xml" if suffix == ".xml" else "json" if suffix == ".json" else None
-    return read_text(data, source=str(path), fmt=fmt, base_dir=p.parent, limits=lim)
+    return read_text(data, source=str(path), fmt=format_of(p), base_dir=p.parent, limits=lim)
 
 
 def read_text(
@@ -195,6 +201,7 @@ __all__ = [
     "Document",
     "FormatError",
     "FormatLimits",
+    "format_of",
     "read_file",
     "read_text",
     "resolve_subtrees",
