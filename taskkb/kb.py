@@ -425,17 +425,16 @@ class KnowledgeBase:
                 stale = subtree_ids(old) & set(trees)
                 relinked.append((task, Tree(old.id, unlink(old.root, stale))))
             linked = self._resolve(tx, [t for _, t in relinked], trees)
-            changed: list[tuple[int, Tree]] = []
-            for (task, _), tree in zip(relinked, linked, strict=True):
+            # Prepared once: the canonical JSON and hash written are those of the vectors.
+            again, models = prepare_trees(linked, self._method_map(methods))
+            items: list[tuple[int, PreparedTree, Mapping[str, ModelIdentity]]] = []
+            for (task, _), p in zip(relinked, again, strict=True):
                 done.add(task.id)
-                outcome = tx.replace_content(task.id, tree.canonical_json(), tree.content_hash)
+                outcome = tx.replace_content(task.id, p.canonical_json, p.content_hash)
                 if outcome.status == "updated":
-                    changed.append((outcome.task_id, tree))
-            again, models = prepare_trees([t for _, t in changed], self._method_map(methods))
-            items = [(task_id, p, models) for (task_id, _), p in zip(changed, again,
-                                                                        strict=True)]
+                    items.append((outcome.task_id, p, models))
             self._store_prepared(tx, items, methods)
-            touched += len(changed)
+            touched += len(items)
             defined = {p.tree_id: p for _, p, _ in items}
         return touched
 
