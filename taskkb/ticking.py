@@ -979,79 +979,54 @@ class _ForceFailure(_Force):
 
 
 class _Repeat(_Decorator):
-    """Repeat ``num_cycles`` (-1: forever) successes; RUNNING between iterations."""
+    """Repeat ``num_cycles`` (-1: forever) successes; RUNNING between iterations. The base
+    of RetryUntilSuccessful, which differs only in the class attributes below."""
 
-    __slots__ = ("count", "cycles")
+    port = "num_cycles"  # how many times ``counted`` is wanted (-1: forever)
+    counted = SUCCESS  # the child status that counts and ticks the child again
+    ends_on = FAILURE  # the child status that ends the loop at once (and is returned)
+    __slots__ = ("count", "limit")
 
     def setup(self, outcomes: _OutcomeTable) -> None:
-        c = _int_port(self.node, "num_cycles", 1)
-        self.cycles = 1 if c is None else c
+        c = _int_port(self.node, self.port, 1)
+        self.limit = 1 if c is None else c
         self.count = 0
 
     def tick(self, ctx: _Ctx) -> Tick:
-        loop = self.count < self.cycles or self.cycles == -1
+        loop = self.count < self.limit or self.limit == -1
         self.status = RUNNING
         while loop:
             prev = self.child.status
             st = yield self.child
-            if st is SUCCESS:
+            if st is self.counted:
                 self.count += 1
-                loop = self.count < self.cycles or self.cycles == -1
+                loop = self.count < self.limit or self.limit == -1
                 _halt_child(self, 0)
                 if prev is IDLE and loop:
                     return RUNNING  # emitWakeUpSignal(): ticked again at once
-            elif st is FAILURE:
+            elif st is self.ends_on:
                 self.count = 0
                 _halt_child(self, 0)
-                return FAILURE
+                return st
             elif st is RUNNING:
                 return RUNNING
             else:
                 _halt_child(self, 0)
                 return SKIPPED
         self.count = 0
-        return SUCCESS
+        return self.counted
 
     def halt_local(self) -> None:
         self.count = 0
 
 
-class _Retry(_Decorator):
+class _Retry(_Repeat):
     """RetryUntilSuccessful ``num_attempts`` (-1: forever); RUNNING between attempts."""
 
-    __slots__ = ("attempts", "count")
-
-    def setup(self, outcomes: _OutcomeTable) -> None:
-        a = _int_port(self.node, "num_attempts", 1)
-        self.attempts = 1 if a is None else a
-        self.count = 0
-
-    def tick(self, ctx: _Ctx) -> Tick:
-        loop = self.count < self.attempts or self.attempts == -1
-        self.status = RUNNING
-        while loop:
-            prev = self.child.status
-            st = yield self.child
-            if st is SUCCESS:
-                self.count = 0
-                _halt_child(self, 0)
-                return SUCCESS
-            if st is FAILURE:
-                self.count += 1
-                loop = self.count < self.attempts or self.attempts == -1
-                _halt_child(self, 0)
-                if prev is IDLE and loop:
-                    return RUNNING
-            elif st is RUNNING:
-                return RUNNING
-            else:
-                _halt_child(self, 0)
-                return SKIPPED
-        self.count = 0
-        return FAILURE
-
-    def halt_local(self) -> None:
-        self.count = 0
+    port = "num_attempts"
+    counted = FAILURE
+    ends_on = SUCCESS
+    __slots__ = ()
 
 
 class _KeepRunningUntilFailure(_Decorator):
