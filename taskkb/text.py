@@ -128,3 +128,18 @@ def _words(
                 words.append(w)
                 seen.add(w.lower())
     return tuple(words)
+
+
+# Lucene's English stop words (the list bm25s and Elasticsearch use): what a free-text query
+# drops before it is matched or embedded. Short on purpose: "not", "no" are kept out of trees'
+# words by nobody, but in a description they are noise as often as not.
+STOP_WORDS = frozenset({
+    "a", "an", "and", "are", "as", "at", "be", "but", "by", "for", "if", "in", "into", "is",
+    "it", "no", "not", "of", "on", "or", "such", "that", "the", "their", "then", "there",
+    "these", "they", "this", "to", "was", "will", "with",
+})
+
+
+def query_words(text: str) -> list[str]:
+    """A free-text query's words: split as IDs are, lowercased, stop words dropped."""
+    return [w for w in split_identifier(text) if w not in STOP_WORDS]
