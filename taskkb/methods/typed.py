@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 
 from taskkb.catalog import canonical_id
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
-from taskkb.methods.word import DEFAULT_DECAY, phrase_vectors, tree_oov
+from taskkb.methods.word import DEFAULT_DECAY, TextQuery, phrase_vectors, text_vectors, tree_oov
 from taskkb.methods.word import path_weight as word_path_weight
 from taskkb.text import DEFAULT_RULE, TextRule, split_identifier
 from taskkb.tree import Kind, Node, Path, parse_path
@@ -256,6 +256,9 @@ class TypedMethod:
         strength: the scale of the structure block against the paper's block.
         marker: a role marker's length in mean word-vector norms (0: no markers).
         seed: the seed of the role signs and marker directions.
+        text_query: how :meth:`embed_text` embeds free text's word block: ``"sif"`` (default)
+            or ``"flat"`` (see :func:`taskkb.methods.word.text_vectors`). Queries only: not in
+            :meth:`parameters`, so stored vectors and the identity do not depend on it.
     """
 
     vectors: WordVectors | None = None
@@ -266,6 +269,7 @@ class TypedMethod:
     marker: float = DEFAULT_MARKER
     seed: int = DEFAULT_SEED
     name: str = "typed"
+    text_query: TextQuery = "sif"
     _tables: tuple[np.ndarray, np.ndarray] | None = field(
         default=None, init=False, repr=False, compare=False)
     _identity: ModelIdentity | None = field(
@@ -426,10 +430,11 @@ class TypedMethod:
         return self.embed([tree])
 
     def embed_text(self, texts: Sequence[str]) -> np.ndarray:
-        """Free text as one action node would be: ``[Eq. (1) over its words ; 0]``."""
+        """Free-text queries: ``[the word method's query vector ; 0]`` (see
+        :func:`taskkb.methods.word.text_vectors`; ``"flat"`` is Eq. (1) over all its words)."""
         import numpy as np
 
-        vectors, _, _ = self._phrase_vectors([tuple(split_identifier(t)) for t in texts])
+        vectors = text_vectors(self._wv(), texts, self.text_query)
         out = np.zeros((len(texts), self.dim), dtype=np.float32)
         out[:, : self.word_dim] = vectors
         return out

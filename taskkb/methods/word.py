@@ -33,7 +33,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from taskkb.methods.base import EmbeddingBatch, TreeLike, root_of
 from taskkb.text import DEFAULT_RULE, TextRule
@@ -46,6 +46,10 @@ if TYPE_CHECKING:
     from taskkb.encoders.words import WordVectors
 
 DEFAULT_DECAY = 5.0
+
+TextQuery = Literal["sif", "flat"]
+SIF_A = 1e-6  # SIF's a, chosen on btgenbot-dev (docs/embeddings.md, "Free-text queries")
+ZIPF_C = 1.0  # the c of p(w) ∝ 1/(rank + c), rank 0-based
 
 
 def decay_weight(position: int, decay: float = DEFAULT_DECAY) -> float:
@@ -152,6 +156,55 @@ def phrase_vectors(
     return vectors.reshape(len(phrases), wv.dim), oov, known_any
 
 
+@lru_cache(maxsize=8)
+def _zipf_norm(size: int, c: float) -> float:
+    """``sum_{r < size} 1/(r + c)``: the normaliser of the Zipf estimate of ``p(w)``."""
+    import numpy as np
+
+    return float(np.sum(1.0 / (np.arange(size, dtype=np.float64) + c)))
+
+
+def sif_weight(rank: int, size: int, a: float = SIF_A, c: float = ZIPF_C) -> float:
+    """SIF's ``a / (a + p(w))`` (Arora et al. 2017) for the word of frequency rank ``rank``
+    (0-based) in a vocabulary of ``size`` words, ``p(w) = (1/(rank + c)) / sum_r 1/(r + c)``
+    (Zipf; GloVe 6B's vocabulary is stored most frequent first, so a row is a rank)."""
+    p = 1.0 / ((rank + c) * _zipf_norm(size, c))
+    return a / (a + p)
+
+
+def sif_text_vectors(
+    wv: WordVectors, texts: Sequence[str], a: float = SIF_A, c: float = ZIPF_C
+) -> np.ndarray:
+    """Free-text queries, ``(n, dim)`` float64: per text, the SIF-weighted mean of the
+    vectors of its known :func:`taskkb.text.query_words` (zeros when none is known)."""
+    import numpy as np
+
+    from taskkb.text import query_words
+
+    out = np.zeros((len(texts), wv.dim), dtype=np.float64)
+    size = len(wv)
+    for t, text in enumerate(texts):
+        rows = [i for i in wv.indices(query_words(text)) if i is not None]
+        if not rows:
+            continue
+        weights = np.array([sif_weight(i, size, a, c) for i in rows], dtype=np.float64)
+        vecs = np.asarray(wv.vectors[np.asarray(rows, dtype=np.int64)], dtype=np.float64)
+        out[t] = weights @ vecs / weights.sum()
+    return out
+
+
+def text_vectors(wv: WordVectors, texts: Sequence[str], text_query: TextQuery) -> np.ndarray:
+    """Free text under ``text_query``: ``"sif"`` (:func:`sif_text_vectors`) or ``"flat"``
+    (one action node: Eq. (1) over all its words, stop words included), ``(n, dim)``."""
+    if text_query == "sif":
+        return sif_text_vectors(wv, texts)
+    if text_query == "flat":
+        from taskkb.text import split_identifier
+
+        return phrase_vectors(wv, [tuple(split_identifier(t)) for t in texts])[0]
+    raise ValueError(f"text_query must be 'sif' or 'flat', not {text_query!r}")
+
+
 def tree_oov(
     tree_phrases: Sequence[set[int]],
     phrase_oov: Sequence[tuple[str, ...]],
@@ -193,6 +246,9 @@ class WordMethod:
         rule: how node words are made.
         model: a word-vector spec (see :func:`taskkb.encoders.load_word_vectors`); ``None`` is
             GloVe 6B 50d.
+        text_query: how :meth:`embed_text` embeds free text: ``"sif"`` (default, see
+            :func:`sif_text_vectors`) or ``"flat"`` (as one action node). Queries only: tree
+            vectors and the model identity do not depend on it.
     """
 
     vectors: WordVectors | None = None
@@ -200,6 +256,7 @@ class WordMethod:
     rule: TextRule = DEFAULT_RULE
     model: str | None = None
     name: str = "word"
+    text_query: TextQuery = "sif"
     _identity: ModelIdentity | None = field(default=None, init=False, repr=False)
 
     def _wv(self) -> WordVectors:
@@ -267,13 +324,10 @@ class WordMethod:
         return self.embed([tree])
 
     def embed_text(self, texts: Sequence[str]):
-        """Free text as one action node would be: Eq. (1) over its words, ``(n, dim)``."""
+        """Free-text queries, ``(n, dim)``, under :attr:`text_query` (see :func:`text_vectors`)."""
         import numpy as np
 
-        from taskkb.text import split_identifier
-
-        phrases = [tuple(split_identifier(t)) for t in texts]
-        return phrase_vectors(self._wv(), phrases)[0].astype(np.float32)
+        return text_vectors(self._wv(), texts, self.text_query).astype(np.float32)
 
     def phrase_vector(self, words: Sequence[str]):
         """Eq. (1) for one phrase: the mean of its known words' vectors (zeros if none)."""
@@ -282,6 +336,9 @@ class WordMethod:
 
 __all__ = [
     "DEFAULT_DECAY",
+    "SIF_A",
+    "ZIPF_C",
+    "TextQuery",
     "WordMethod",
     "child_factor",
     "decay_weight",
@@ -289,5 +346,8 @@ __all__ = [
     "leaf_terms",
     "path_weight",
     "phrase_vectors",
+    "sif_text_vectors",
+    "sif_weight",
+    "text_vectors",
     "tree_oov",
 ]
