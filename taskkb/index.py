@@ -137,6 +137,13 @@ class VectorIndex:
         at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
         return np.where(self._ids[at] == ids, self._norms[at], 0.0)
 
+    def unit_vectors(self, ids: np.ndarray) -> np.ndarray:
+        """The stored (unit) vectors of ids that are in the index, ``(n, dim)`` float64."""
+        out = np.zeros((len(ids), self.dim), dtype=np.float64)
+        for j, task_id in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
+            out[j] = self._faiss.reconstruct(int(task_id))
+        return out
+
     def search(
         self,
         queries: np.ndarray,

@@ -31,10 +31,15 @@ if TYPE_CHECKING:
     from taskkb.encoders.identity import ModelIdentity
     from taskkb.index import VectorIndex
     from taskkb.ingestion import PreparedTree
+    from taskkb.lexical import LexicalIndex, QueryVector
     from taskkb.methods import EmbeddingMethod
     from taskkb.store import AddOutcome, Store, StoredTask, Transaction
 
 Measure = Literal["angular", "magnitude"]
+SEARCH_METHODS = ("hybrid", "lexical", "word", "sentence", "typed")
+"""What ``similar`` accepts: the paper's dense methods, the lexical index, or both fused."""
+DEFAULT_SEARCH = "word"
+DENSE_FOR_HYBRID = "word"
 MANIFEST_NAME = "manifest.json"
 DEFAULT_BATCH = 1000
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
@@ -48,7 +53,11 @@ class Result:
     """One answer of :meth:`KnowledgeBase.similar`.
 
     ``score`` is the measure asked for: angular similarity (Eq. 4) by default, magnitude
-    similarity (Eq. 5) with ``measure="magnitude"``; both are always given too.
+    similarity (Eq. 5) with ``measure="magnitude"``; for ``method="hybrid"`` the fused score
+    (:mod:`taskkb.hybrid`), for ``"lexical"`` the TF-IDF cosine. ``angular`` and
+    ``magnitude`` are the dense method's (``magnitude`` is None for ``"lexical"``, which has
+    no dense vector). ``explain`` (with ``explain=True``) says why the task came back: the
+    terms, actions and sub-trees query and task share, and each signal's score and rank.
     """
 
     rank: int
@@ -57,8 +66,9 @@ class Result:
     category: str | None
     score: float
     angular: float
-    magnitude: float
+    magnitude: float | None
     source: str
+    explain: dict[str, Any] | None = None
 
     @property
     def name(self) -> str:
@@ -188,6 +198,7 @@ class KnowledgeBase:
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
         self._indexes: dict[str, _LiveIndex] = {}
+        self._lexical: LexicalIndex | None = None
 
     def close(self) -> None:
         """Release the database connections."""
@@ -613,6 +624,98 @@ class KnowledgeBase:
             live.index, live.revision = rebuilt.index, rebuilt.revision
         return True
 
+    # -- the lexical index --------------------------------------------------------------
+
+    def _lexical_path(self) -> Path | None:
+        from taskkb.fields import FIELDS_VERSION
+
+        word = self._index_path("word", "x", "x" * 12)  # the index directory, or None
+        return None if word is None else word.parent / f"lexical-v{FIELDS_VERSION}.idx"
+
+    def sync_lexical(self, *, save: bool = False) -> LexicalIndex:
+        """The lexical index, caught up with the store (any process's writes)."""
+        from taskkb.lexical import LexicalIndex
+
+        revision = self.store.revision()
+        live = self._lexical
+        if live is not None and live.revision == revision:
+            return live
+        path = self._lexical_path()
+        if live is None and path is not None and path.exists():
+            try:
+                live = LexicalIndex.load(path)
+            except ValueError:
+                live = None  # unreadable or truncated: rebuilt below
+        changed = False
+        if live is not None and live.revision != revision:
+            live, changed = self._lexical_catch_up(live), True
+        if live is None:
+            live, changed = self._lexical_build(), True
+        self._lexical = live
+        if (save or changed) and path is not None:
+            with contextlib.suppress(OSError):  # a read-only location: kept in memory
+                live.save(path)
+        return live
+
+    def _lexical_docs(self, r: Any, task_ids: Sequence[int] | None = None
+                      ) -> Iterator[tuple[int, Mapping[str, float]]]:
+        from taskkb.fields import stored_terms
+
+        for page in r.text_rows(task_ids):
+            for task_id, tree_id, canonical, xml, is_main in page:
+                yield task_id, stored_terms(tree_id, canonical, xml, is_main)
+
+    def _lexical_build(self) -> LexicalIndex:
+        from taskkb.lexical import LexicalIndex
+
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            return LexicalIndex.build(self._lexical_docs(r), revision)
+
+    def _lexical_catch_up(self, live: LexicalIndex) -> LexicalIndex:
+        """Apply the store's changes since the index's revision; rebuild when that fails."""
+        import numpy as np
+
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            changed = np.union1d(r.removed_since(live.revision), r.written_since(live.revision))
+            fresh = list(self._lexical_docs(r, changed.tolist()))
+            expected = r.count()
+        updated = live.updated(fresh, remove=changed.tolist(), revision=revision)
+        if len(updated) != expected:  # anything unexpected: the store is the truth
+            return self._lexical_build()
+        return updated
+
+    def rebuild_lexical(self) -> LexicalIndex:
+        """Throw the lexical index away and build it again from the database."""
+        self._lexical = None
+        path = self._lexical_path()
+        if path is not None:
+            path.unlink(missing_ok=True)
+        return self.sync_lexical(save=True)
+
+    def check_lexical(self) -> dict[str, Any]:
+        """Compare the lexical index file with the database, changing nothing."""
+        from taskkb.lexical import LexicalIndex
+
+        path = self._lexical_path()
+        out: dict[str, Any] = {"method": "lexical", "path": str(path),
+                               "tasks_in_db": self.count(), "revision_db": self.store.revision(),
+                               "tasks_in_index": None, "revision_index": None}
+        if path is None or not path.exists():
+            out["status"] = "missing"
+            return out
+        try:
+            index = LexicalIndex.load(path)
+        except ValueError as exc:
+            out["status"] = f"unreadable ({exc})"
+            return out
+        out["tasks_in_index"] = len(index)
+        out["revision_index"] = index.revision
+        ok = index.revision == out["revision_db"] and len(index) == out["tasks_in_db"]
+        out["status"] = "ok" if ok else "behind the database"
+        return out
+
     # -- queries -----------------------------------------------------------------------
 
     def query_vector(
@@ -663,20 +766,197 @@ class KnowledgeBase:
         query: Tree | int | str,
         k: int = 10,
         *,
-        method: str = "word",
+        method: str = DEFAULT_SEARCH,
         measure: Measure = "angular",
         category: str | None = None,
+        explain: bool = False,
+        dense: str = DENSE_FOR_HYBRID,
     ) -> list[Result]:
         """The stored tasks most like ``query`` (a tree, a task id or text), best first.
 
+        ``method`` is a dense method (``word``, ``typed``, ``sentence``: the paper's
+        vectors), ``lexical`` (TF-IDF over every text field, :mod:`taskkb.lexical`) or
+        ``hybrid`` (both, fused: :mod:`taskkb.hybrid`; ``dense`` names its dense method).
         ``measure="angular"`` ranks by Eq. (4). ``measure="magnitude"`` takes the
-        ``RERANK_POOL * k`` angular neighbours and re-ranks them by Eq. (5), ties broken by
-        Eq. (4): magnitude alone would match any tree of similar size, so it refines the
-        semantic neighbourhood rather than replacing it. The query task is never an answer.
+        ``RERANK_POOL * k`` best and re-ranks them by Eq. (5) of the dense vectors, ties
+        broken by the first ranking: magnitude alone would match any tree of similar size,
+        so it refines the neighbourhood rather than replacing it. The query task is never
+        an answer. ``explain=True`` fills each result's ``explain``.
         """
+        if method not in SEARCH_METHODS:
+            raise TaskKBError(f"unknown method {method!r}: choose one of "
+                              f"{', '.join(SEARCH_METHODS)}")
+        if measure not in ("angular", "magnitude"):
+            raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
+        if k < 1:
+            raise TaskKBError("k must be at least 1")
+        if isinstance(query, str):
+            query = _checked_text(query)
+        if method in ("lexical", "hybrid"):
+            return self._similar_fused(query, k, method, measure, category, explain, dense)
         vector, own = self.query_vector(query, method)
-        return self.search_vector(vector, k, method=method, measure=measure,
-                                  category=category, exclude=() if own is None else (own,))
+        if isinstance(query, str) and not vector.any() and method != "sentence":
+            raise TaskKBError("no word of the query is known to the word model; try "
+                              "--method hybrid or other words")
+        results = self.search_vector(vector, k, method=method, measure=measure,
+                                     category=category, exclude=() if own is None else (own,))
+        if explain:
+            results = self._explained(results, query, method, dense=method, vector=vector)
+        return results
+
+    def _lexical_query(self, query: Tree | int | str) -> tuple[QueryVector, Tree | None]:
+        """The lexical query vector, and the query tree when there is one."""
+        from taskkb.fields import text_terms, tree_terms
+
+        lexical = self.sync_lexical()
+        if isinstance(query, int):
+            self.get(query)  # an unknown id is the user's mistake
+            return lexical.row_vector(query), self.get(query).tree()
+        if isinstance(query, Tree):
+            resolved = self._resolve_for_query(query)
+            return lexical.query(tree_terms(resolved)), resolved
+        return lexical.query(text_terms(query)), None
+
+    def _similar_fused(self, query: Tree | int | str, k: int, method: str, measure: Measure,
+                       category: str | None, explain: bool, dense: str) -> list[Result]:
+        import numpy as np
+
+        from taskkb import hybrid
+
+        if dense not in ("word", "typed", "sentence"):
+            raise TaskKBError(f"unknown dense method {dense!r}: word, typed or sentence")
+        if self.count() == 0:
+            raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' first")
+        if method == "lexical" and measure == "magnitude":
+            raise TaskKBError("--measure magnitude needs a dense vector: use --method hybrid "
+                              "or a dense method")
+        q, _ = self._lexical_query(query)
+        lexical = self.sync_lexical()
+        own = query if isinstance(query, int) else None
+        if isinstance(query, Tree):
+            same = self.store.ids_by_content_hash([self._resolve_for_query(query).content_hash])
+            own = next(iter(same.values()), None)
+        exclude = () if own is None else (own,)
+        allow = self._category_ids(category)
+        pool = k * RERANK_POOL if measure == "magnitude" else k
+        if method == "lexical":
+            if q.empty:
+                raise TaskKBError("no term of the query occurs in any stored task")
+            ids, scores = lexical.search(q, pool, exclude=exclude, allow=allow)
+            fused = [hybrid.Fused(int(i), float(sc), float(sc), 0.0)
+                     for i, sc in zip(ids, scores, strict=True)]
+            index, vector = None, None
+        else:
+            vector, _ = self.query_vector(query, dense)
+            index = self.sync_index(dense)
+            if q.empty and not np.asarray(vector).any():
+                raise TaskKBError("nothing in the query is known: no term occurs in a stored "
+                                  "task and no word has a vector")
+            alpha = hybrid.ALPHA_TEXT if isinstance(query, str) else hybrid.ALPHA_TREE
+            fused = hybrid.fuse(lexical, q, index, np.asarray(vector), pool, alpha,
+                                exclude=exclude, allow=allow,
+                                pool=max(hybrid.POOL, pool))
+        return self._fused_results(fused, k, method, measure, index, vector, query, explain,
+                                   dense)
+
+    def _category_ids(self, category: str | None) -> np.ndarray | None:
+        import numpy as np
+
+        if category is None:
+            return None
+        allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+        if len(allow) == 0:
+            raise TaskKBError(f"no task has category {category!r}")
+        return allow
+
+    def _fused_results(self, fused: list, k: int, method: str, measure: Measure,
+                       index: VectorIndex | None, vector: np.ndarray | None,
+                       query: Tree | int | str, explain: bool, dense: str) -> list[Result]:
+        import numpy as np
+
+        from taskkb.similarity import angular_from_cosine
+
+        ids = [f.task_id for f in fused]
+        magnitude: dict[int, float | None] = dict.fromkeys(ids)
+        if index is not None and vector is not None:
+            qnorm = float(np.linalg.norm(vector))
+            norms = index.norm_of(np.array(ids, dtype=np.int64))
+            for tid, n in zip(ids, norms.tolist(), strict=True):
+                biggest = max(n, qnorm)
+                magnitude[tid] = 1 - abs(n - qnorm) / biggest if biggest > 0 else 1.0
+        if measure == "magnitude":
+            order = sorted(range(len(fused)), key=lambda i: (-(magnitude[ids[i]] or 0.0), i))
+            fused = [fused[i] for i in order[:k]]
+        fused = fused[:k]
+        rows = {t.id: t for t in self.store.get_task_summaries([f.task_id for f in fused])}
+        results = []
+        for f in fused:
+            task = rows.get(f.task_id)
+            if task is None:
+                continue  # removed by another process since the index was caught up
+            cos = f.dense if method == "hybrid" else f.lexical
+            score = magnitude[f.task_id] if measure == "magnitude" else f.score
+            results.append(Result(len(results) + 1, task.id, task.tree_id, task.category,
+                                  float(score), float(angular_from_cosine(np.array(cos))),
+                                  magnitude[f.task_id], task.source))
+        if explain:
+            results = self._explained(results, query, method, dense=dense, vector=vector)
+        return results
+
+    def _explained(self, results: list[Result], query: Tree | int | str, method: str, *,
+                   dense: str, vector: np.ndarray | None) -> list[Result]:
+        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`)."""
+        import dataclasses
+
+        import numpy as np
+
+        from taskkb import hybrid
+        from taskkb.fields import surface_forms, tree_surface_forms
+        from taskkb.similarity import angular_from_cosine
+
+        if not results:
+            return results
+        q, qtree = self._lexical_query(query)
+        lexical = self.sync_lexical()
+        ids = [r.id for r in results]
+        lex_scores, lex_ranks = lexical.rank_of(q, ids)
+        dense_part: dict[int, tuple[float, int]] = {}
+        if vector is None and method != "lexical":
+            vector, _ = self.query_vector(query, dense)
+        if vector is not None and np.asarray(vector).any():
+            index = self.sync_index(dense)
+            everything = index.search(np.asarray(vector)[None, :], len(index))[0]
+            position = {int(i): n + 1 for n, i in enumerate(everything.ids.tolist())}
+            for i, c in zip(everything.ids.tolist(), everything.cosine.tolist(), strict=True):
+                if i in ids:
+                    dense_part[int(i)] = (float(c), position[int(i)])
+        forms = (surface_forms(query) if isinstance(query, str)
+                 else tree_surface_forms(qtree) if qtree is not None else {})
+        q_actions = _leaf_ids(qtree) if qtree is not None else set()
+        q_subtrees = subtree_ids(qtree) if qtree is not None else set()
+        out = []
+        for r, ls, lr in zip(results, lex_scores.tolist(), lex_ranks.tolist(), strict=True):
+            tree = self.get(r.id).tree()
+            signals: dict[str, dict[str, Any]] = {
+                "lexical": {"score": round(ls, 6), "rank": int(lr)}}
+            if r.id in dense_part:
+                c, rank = dense_part[r.id]
+                signals[dense] = {"score": round(float(angular_from_cosine(np.array(c))), 6),
+                                  "cosine": round(c, 6), "rank": rank}
+            if method == "hybrid":
+                signals["hybrid"] = {"score": round(r.score, 6), "rank": r.rank}
+            terms = [(forms.get(t, t), w) for t, w in lexical.shared_terms(q, r.id)]
+            if isinstance(query, str):
+                words = set(surface_forms(query))
+                actions = sorted(i for i in _leaf_ids(tree)
+                                 if set(surface_forms(i)) & words)
+            else:
+                actions = sorted(q_actions & _leaf_ids(tree))
+            info = hybrid.explanation(signals=signals, shared_terms=terms,
+                                      shared_actions=actions,
+                                      shared_subtrees=sorted(q_subtrees & subtree_ids(tree)))
+            out.append(dataclasses.replace(r, explain=info))
+        return out
 
     def search_vector(
         self,
@@ -708,7 +988,7 @@ class KnowledgeBase:
             if len(allow) == 0:
                 raise TaskKBError(f"no task has category {category!r}")
         ranked = rank_hits(index, np.asarray(vector), k, measure, exclude=exclude, allow=allow)
-        tasks = {t.id: t for t in self.store.get_tasks([r[0] for r in ranked])}
+        tasks = {t.id: t for t in self.store.get_task_summaries([r[0] for r in ranked])}
         results = []
         for rank, (task_id, score, angular, magnitude) in enumerate(ranked, start=1):
             task = tasks.get(task_id)
@@ -751,6 +1031,29 @@ def rank_hits(
          float(angular[i]), float(magnitude[i]))
         for i in order
     ]
+
+
+def _leaf_ids(tree: Tree) -> set[str]:
+    """The IDs of a tree's actions and conditions."""
+    return {n.id for _, n in tree.walk() if n.kind.is_leaf_kind}
+
+
+def _checked_text(text: str) -> str:
+    """A free-text query, or the user's mistake in one line."""
+    from taskkb.fields import MAX_QUERY_CHARS
+    from taskkb.text import query_words, split_identifier
+
+    text = text.strip()
+    if not text:
+        raise TaskKBError("empty query text")
+    if len(text) > MAX_QUERY_CHARS:
+        raise TaskKBError(f"query text of {len(text):,} characters: at most "
+                          f"{MAX_QUERY_CHARS:,}")
+    if not split_identifier(text):
+        raise TaskKBError("the query text has no words (only punctuation)")
+    if not query_words(text):
+        raise TaskKBError("the query text has only stop words ('the', 'and', ...)")
+    return text
 
 
 def _manifest_labels(inputs: Sequence[str]) -> dict[str, dict[str, Any]]:

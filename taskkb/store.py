@@ -274,6 +274,16 @@ class AddOutcome:
 
 
 @dataclass(frozen=True, slots=True)
+class TaskSummary:
+    """The light form of a stored task: what a search result shows."""
+
+    id: int
+    tree_id: str
+    category: str | None
+    source: str
+
+
+@dataclass(frozen=True, slots=True)
 class StoredTask:
     """A task as stored."""
 
@@ -785,6 +795,19 @@ class Reader:
             found.update((r.id, _task(r)) for r in self._conn.execute(q))
         return [found[i] for i in unique if i in found]
 
+    def get_task_summaries(self, task_ids: Sequence[int]) -> list[TaskSummary]:
+        """What a result prints (id, tree ID, category, source), in the order asked;
+        unknown ids are left out. No tree or source text is fetched."""
+        t = tasks.c
+        found: dict[int, TaskSummary] = {}
+        unique = list(dict.fromkeys(int(i) for i in task_ids))
+        for chunk in _chunks(unique):
+            q = sa.select(t.id, t.tree_id, t.category, t.source).where(
+                _in(self._conn, t.id, chunk))
+            found.update((r[0], TaskSummary(r[0], r[1], r[2], r[3]))
+                         for r in self._conn.execute(q))
+        return [found[i] for i in unique if i in found]
+
     def find_tasks(
         self,
         *,
@@ -918,6 +941,42 @@ class Reader:
             found.update((r[0], r[1]) for r in self._conn.execute(q))
         ids = sorted(found)
         return np.array(ids, dtype=np.int64), _vectors([found[i] for i in ids], method)
+
+    def text_rows(
+        self, task_ids: Sequence[int] | None = None, *, after_id: int = 0, batch: int = 2_000
+    ) -> Iterator[list[tuple[int, str, str, str | None, bool]]]:
+        """``(id, tree_id, canonical_json, source_xml, is_main)`` pages in id order, for the
+        lexical index: every task, or only ``task_ids``. Nothing else is fetched."""
+        t = tasks.c
+        cols = (t.id, t.tree_id, t.canonical_json, t.source_xml, t.meta)
+
+        def rows(q: Any) -> list[tuple[int, str, str, str | None, bool]]:
+            return [(r[0], r[1], r[2], r[3], bool((r[4] or {}).get("main", False)))
+                    for r in self._conn.execute(q)]
+
+        if task_ids is not None:
+            wanted = sorted({int(i) for i in task_ids})
+            for chunk in _chunks(wanted):
+                yield rows(sa.select(*cols).where(_in(self._conn, t.id, chunk)).order_by(t.id))
+            return
+        q = sa.select(*cols).where(t.id > bindparam("after")).order_by(t.id).limit(batch)
+        last = int(after_id)
+        while True:
+            page = rows(q.params(after=last))
+            if not page:
+                return
+            yield page
+            last = page[-1][0]
+            if len(page) < batch:
+                return
+
+    def written_since(self, revision: int) -> np.ndarray:
+        """Ids of tasks that got vectors (of any method) after ``revision``: new tasks and
+        tasks whose content was replaced."""
+        import numpy as np
+
+        q = sa.select(embeddings.c.task_id).where(embeddings.c.seq > revision).distinct()
+        return np.array(sorted(self._conn.execute(q).scalars()), dtype=np.int64)
 
     def removed_since(self, revision: int) -> np.ndarray:
         """Ids of tasks whose vectors were dropped after ``revision`` (removed or replaced)."""
@@ -1547,6 +1606,11 @@ class Store:
         """See :meth:`Reader.get_tasks`."""
         with self.snapshot() as r:
             return r.get_tasks(task_ids)
+
+    def get_task_summaries(self, task_ids: Sequence[int]) -> list[TaskSummary]:
+        """See :meth:`Reader.get_task_summaries`."""
+        with self.snapshot() as r:
+            return r.get_task_summaries(task_ids)
 
     def find_tasks(
         self,

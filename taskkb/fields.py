@@ -1,0 +1,222 @@
+"""A task's text fields: every word a behavior tree carries, for the lexical index.
+
+The paper's methods see only the words of action IDs. Real trees carry their meaning in
+more places, and :func:`tree_terms` reads all of them (weights are how many times a field's
+terms count; chosen on the dev corpora, see docs/methods.md):
+
+========================  ======  ======================================================
+field                     weight  what
+========================  ======  ======================================================
+``leaf``                  1       words of action, condition and SubTree IDs (split as
+                                  :mod:`taskkb.text` splits IDs)
+``whole``                 1       each of those IDs whole (``computepathtopose``), so an
+                                  exact node matches more than its words do
+``control``               1       words of control-node and decorator tags/IDs
+                                  (``PipelineSequence`` -> pipeline sequence)
+``tree``                  1       words of the tree's ID (MoveIt Pro: "Close Gripper")
+``name``                  1       words of ``name`` attributes
+``port``                  1       words of port values (planner IDs, topics, prompts such
+                                  as "a red block"; numbers stay: "1 Hz")
+``key``                   1       words of port names (``planner_id``, ``server_name``)
+``description``           1       ``_description`` and other free-text attributes
+``comment``               1       XML comments inside the tree's ``<BehaviorTree>``, and
+                                  for a file's main (or only) tree the comments outside
+                                  every ``<BehaviorTree>``
+========================  ======  ======================================================
+
+Every word is lowercased, English stop words are dropped (:data:`taskkb.text.STOP_WORDS`),
+and the rest is stemmed with the Snowball English stemmer (PyStemmer), so that "replans",
+"replanning" and ``Replan`` meet. Queries go through the same analyzer.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from functools import lru_cache
+from typing import Any
+
+from taskkb.text import STOP_WORDS, split_identifier
+from taskkb.tree import Kind, Node, Tree
+
+FIELDS_VERSION = 1
+"""Bumped whenever what a field holds or weighs changes: an index of another version is
+rebuilt."""
+
+FIELD_WEIGHTS: Mapping[str, int] = {
+    "leaf": 1, "whole": 1, "control": 1, "tree": 1, "name": 1, "port": 1, "key": 1,
+    "description": 1, "comment": 1,
+}
+DESCRIPTION_KEYS = frozenset({"_description", "description", "_doc", "doc", "_comment",
+                              "comment", "_note", "note"})
+MAX_QUERY_CHARS = 10_000
+
+_COMMENT = re.compile(r"<!--(.*?)-->", re.S)
+_TREE_ELEMENT = re.compile(
+    r"<BehaviorTree\b([^>]*)>(.*?)</BehaviorTree\s*>|<BehaviorTree\b[^>]*/>", re.S
+)
+_ID_ATTR = re.compile(r"""\bID\s*=\s*(?:"([^"]*)"|'([^']*)')""")
+_LEAFY = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
+
+
+@lru_cache(maxsize=1)
+def _stemmer() -> Any:
+    import Stemmer
+
+    return Stemmer.Stemmer("english")
+
+
+@lru_cache(maxsize=262_144)
+def _stem(word: str) -> str:
+    return _stemmer().stemWord(word)
+
+
+def analyze(words: Iterable[str]) -> list[str]:
+    """Lowercased words -> index terms: stop words out, Snowball-stemmed."""
+    return [_stem(w) for w in words if w not in STOP_WORDS]
+
+
+def words_of(text: str) -> list[str]:
+    """The words of any text (an ID, a value, a comment), split as IDs are, lowercased."""
+    return split_identifier(text)
+
+
+def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
+    """The XML comments of a file: by the ID of the ``<BehaviorTree>`` that holds them, and
+    under ``None`` those outside every tree (the file's own)."""
+    out: dict[str | None, list[str]] = {}
+    outside: list[str] = []
+    last = 0
+    for m in _TREE_ELEMENT.finditer(xml):
+        outside.extend(_COMMENT.findall(xml, last, m.start()))
+        last = m.end()
+        if m.group(2) is None:
+            continue
+        ident = _ID_ATTR.search(m.group(1) or "")
+        key = (ident.group(1) if ident.group(1) is not None else ident.group(2)) if ident else ""
+        found = _COMMENT.findall(m.group(2))
+        if found:
+            out.setdefault(key, []).extend(found)
+    outside.extend(_COMMENT.findall(xml, last))
+    if outside:
+        out[None] = outside
+    return out
+
+
+def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = ()
+                ) -> dict[str, list[str]]:
+    """The words of each field of a tree (before analysis; see the module doc)."""
+    root = tree.root if isinstance(tree, Tree) else tree
+    tid = tree.id if isinstance(tree, Tree) else tree_id
+    f: dict[str, list[str]] = {name: [] for name in FIELD_WEIGHTS}
+    f["tree"] += words_of(tid)
+    for _, node in root.walk():
+        _node_fields(node.kind, node.id, node.name, node.ports, f)
+    for text in comments:
+        f["comment"] += words_of(text)
+    return f
+
+
+def _node_fields(kind: Kind, node_id: str, name: str | None,
+                 ports: Iterable[tuple[str, str]], f: dict[str, list[str]]) -> None:
+    if kind in _LEAFY:
+        f["leaf"] += words_of(node_id)
+        f["whole"].append(node_id.lower())
+    else:
+        f["control"] += words_of(node_id)
+    if name:
+        f["name"] += words_of(name)
+    for key, value in ports:
+        if key.lower() in DESCRIPTION_KEYS:
+            f["description"] += words_of(value)
+        else:
+            f["key"] += words_of(key)
+            f["port"] += words_of(value)
+
+
+def json_fields(canonical_json: str, tree_id: str, comments: Iterable[str] = ()
+                ) -> dict[str, list[str]]:
+    """:func:`tree_fields` straight from a stored tree's canonical JSON (no Node objects)."""
+    data = json.loads(canonical_json)
+    f: dict[str, list[str]] = {name: [] for name in FIELD_WEIGHTS}
+    f["tree"] += words_of(tree_id)
+    stack = [data["root"]]
+    while stack:
+        node = stack.pop()
+        ports = node.get("ports") or {}
+        items = ports.items() if isinstance(ports, dict) else ports
+        _node_fields(Kind(node["kind"]), node["id"], node.get("name"), items, f)
+        stack.extend(reversed(node.get("children") or ()))
+    for text in comments:
+        f["comment"] += words_of(text)
+    return f
+
+
+def field_terms(fields: Mapping[str, list[str]],
+                weights: Mapping[str, int] = FIELD_WEIGHTS) -> Counter[str]:
+    """Weighted term counts of a tree's fields (whole IDs are not stemmed)."""
+    counts: Counter[str] = Counter()
+    for name, words in fields.items():
+        weight = weights.get(name, 0)
+        if not weight or not words:
+            continue
+        terms = [w for w in words if w] if name == "whole" else analyze(words)
+        for term in terms:
+            counts[term] += weight
+    return counts
+
+
+def tree_terms(tree: Tree, comments: Iterable[str] = ()) -> Counter[str]:
+    """A tree's weighted index terms."""
+    return field_terms(tree_fields(tree, comments=comments))
+
+
+def text_terms(text: str) -> Counter[str]:
+    """A free-text query's terms (the same analyzer as the trees')."""
+    return Counter(analyze(words_of(text)))
+
+
+def surface_forms(text: str) -> dict[str, str]:
+    """Each term of a text -> the first word that gave it (to show a stem as a word)."""
+    out: dict[str, str] = {}
+    for w in words_of(text):
+        if w not in STOP_WORDS:
+            out.setdefault(_stem(w), w)
+    return out
+
+
+def tree_surface_forms(tree: Tree | Node) -> dict[str, str]:
+    """Each term of a tree -> a word that gave it."""
+    out: dict[str, str] = {}
+    for words in tree_fields(tree).values():
+        for w in words:
+            if w not in STOP_WORDS:
+                out.setdefault(_stem(w), w)
+                out.setdefault(w, w)
+    return out
+
+
+@lru_cache(maxsize=4)  # the tasks of one file come one after another
+def _file_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
+    return comments_by_tree(xml), len(_TREE_ELEMENT.findall(xml))
+
+
+def task_comments(xml: str | None, tree_id: str, is_main: bool) -> list[str]:
+    """A stored task's comments: its own tree's, and the file's for its main (or only)
+    tree."""
+    if not xml or "<!--" not in xml:
+        return []
+    found, trees = _file_comments(xml)
+    own = list(found.get(tree_id, ()))
+    if is_main or trees <= 1:
+        own += found.get(None, [])
+    return own
+
+
+def stored_terms(tree_id: str, canonical_json: str, source_xml: str | None, is_main: bool
+                 ) -> Counter[str]:
+    """A stored task's weighted index terms, from its row."""
+    comments = task_comments(source_xml, tree_id, is_main)
+    return field_terms(json_fields(canonical_json, tree_id, comments))

@@ -1,0 +1,121 @@
+"""Hybrid retrieval: the lexical index and a dense method, fused by a convex combination.
+
+For a query with TF-IDF vector ``q`` and dense vector ``v``, a task with TF-IDF row ``d``
+and dense vector ``u`` scores
+
+    score = (1 - alpha) * cos(q, d) + alpha * cos(v, u)
+
+which is exactly the cosine of the two concatenations ``[sqrt(1-alpha) q̂ ; sqrt(alpha) v̂]``,
+so the hybrid is itself a vector space (the evaluation uses that form). ``alpha`` differs for
+tree queries and text queries; both were chosen on the dev corpora (docs/methods.md has the
+sweep). The candidates are the union of each signal's ``pool`` best; every candidate gets
+both scores exactly, so a task the lexical side misses can still win on the dense side (a
+query with no lexical match gets the dense answers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from taskkb.index import VectorIndex
+    from taskkb.lexical import LexicalIndex, QueryVector
+
+ALPHA_TREE = 0.2
+"""The dense signal's weight for tree queries (FILE, ``--id``)."""
+ALPHA_TEXT = 0.1
+"""The dense signal's weight for text queries (``--text``)."""
+POOL = 100
+"""Candidates taken from each signal (at least; ``RERANK_POOL * k`` when larger)."""
+
+
+@dataclass(frozen=True)
+class Fused:
+    """One answer of the fusion, with each signal's part."""
+
+    task_id: int
+    score: float
+    lexical: float
+    dense: float
+
+
+@dataclass
+class Signals:
+    """What each signal said about the answers (for ``--explain``)."""
+
+    lexical_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dense_cosines: dict[int, float] = field(default_factory=dict)
+
+
+def dense_cosines(index: VectorIndex, vector: np.ndarray, ids: Iterable[int]) -> dict[int, float]:
+    """The cosine of ``vector`` with the stored vectors of ``ids`` (0 for a zero vector)."""
+    ids = [int(i) for i in ids]
+    norm = float(np.linalg.norm(vector))
+    if norm == 0 or not ids:
+        return dict.fromkeys(ids, 0.0)
+    unit = index.unit_vectors(np.array(ids, dtype=np.int64))
+    cos = unit @ (np.asarray(vector, dtype=np.float64) / norm)
+    return {i: float(np.clip(c, -1, 1)) for i, c in zip(ids, cos.tolist(), strict=True)}
+
+
+def fuse(
+    lexical: LexicalIndex,
+    q: QueryVector,
+    index: VectorIndex,
+    vector: np.ndarray,
+    k: int,
+    alpha: float,
+    *,
+    exclude: Iterable[int] = (),
+    allow: np.ndarray | None = None,
+    pool: int = POOL,
+) -> list[Fused]:
+    """The ``k`` best tasks by the fused score, best first (ties: lower id first)."""
+    exclude = [int(i) for i in exclude]
+    want = max(pool, k)
+    lex_ids, _ = lexical.search(q, want, exclude=exclude, allow=allow)
+    candidates = set(lex_ids.tolist())
+    if float(np.linalg.norm(vector)) > 0 and len(index):
+        hits = index.search(np.asarray(vector)[None, :], want, exclude=exclude, allow=allow)[0]
+        candidates.update(hits.ids.tolist())
+    if not candidates:
+        return []
+    ids = np.array(sorted(candidates), dtype=np.int64)
+    all_lex = lexical.scores(q)
+    rows = np.searchsorted(lexical.ids, ids)
+    rows_ok = (rows < len(lexical.ids)) & (lexical.ids[np.minimum(rows, len(lexical.ids) - 1)]
+                                          == ids) if len(lexical.ids) else np.zeros(len(ids), bool)
+    lex = np.where(rows_ok, all_lex[np.minimum(rows, max(len(all_lex) - 1, 0))]
+                   if len(all_lex) else 0.0, 0.0)
+    present = [int(i) for i in ids if int(i) in index]
+    cos = dense_cosines(index, vector, present)
+    dense = np.array([cos.get(int(i), 0.0) for i in ids])
+    score = (1 - alpha) * lex + alpha * dense
+    order = np.lexsort((ids, -score))[:k]
+    return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]
+
+
+def rank_among(scores: np.ndarray, value: float) -> int:
+    """1 + how many scores beat ``value``."""
+    return 1 + int(np.sum(scores > value))
+
+
+def explanation(
+    *,
+    signals: dict[str, dict[str, Any]],
+    shared_terms: list[tuple[str, float]],
+    shared_actions: list[str],
+    shared_subtrees: list[str],
+) -> dict[str, Any]:
+    """The ``explain`` field of a result: what query and answer share, and each signal's
+    score and rank."""
+    return {
+        "signals": signals,
+        "shared_terms": [{"term": t, "weight": round(w, 6)} for t, w in shared_terms],
+        "shared_actions": shared_actions,
+        "shared_subtrees": shared_subtrees,
+    }

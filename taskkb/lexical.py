@@ -1,0 +1,329 @@
+"""The lexical index: TF-IDF over every text field of every stored task, derived from the store.
+
+Each task's weighted term counts (:mod:`taskkb.fields`) become one row. Weighting is
+scikit-learn's ``TfidfTransformer`` (sublinear tf ``1 + ln tf``, smooth idf
+``ln((1 + n) / (1 + df)) + 1``, rows l2-normalised), fitted on the whole knowledge base;
+the score of a task for a query is the cosine of the two TF-IDF vectors. Why TF-IDF rather
+than BM25 (bm25s), and how it scales, is in docs/methods.md.
+
+The index is derived data, like the FAISS index (:mod:`taskkb.index`): one file, written
+atomically, whose manifest names the store revision it reflects. It is stored by column
+(term -> postings), so a query touches only its own terms' postings; ``scipy`` and
+``scikit-learn`` are needed only to (re)build it, never to answer a query. The query side
+applies the same transform with numpy (a test checks it against scikit-learn's).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from taskkb.fields import FIELDS_VERSION
+from taskkb.index import _atomic_write
+
+MANIFEST_VERSION = 1
+_MAGIC = b"TASKKB-LEXICAL-1\n"
+
+
+@dataclass(frozen=True)
+class LexicalManifest:
+    """What a lexical index file holds, checked against the store on open."""
+
+    revision: int
+    count: int
+    terms: int
+    postings: int
+    fields_version: int = FIELDS_VERSION
+    version: int = MANIFEST_VERSION
+
+
+@dataclass(frozen=True)
+class QueryVector:
+    """A query's TF-IDF vector: term columns (sorted) and their weights (unit norm).
+
+    ``unknown`` counts the query's terms that no stored task has.
+    """
+
+    columns: np.ndarray  # int64
+    weights: np.ndarray  # float64
+    unknown: int = 0
+
+    @property
+    def empty(self) -> bool:
+        """True when no term of the query is in the index."""
+        return len(self.columns) == 0
+
+
+class LexicalIndex:
+    """TF-IDF rows of task ids, stored by term (CSC), with the raw counts to re-fit."""
+
+    def __init__(self, ids: np.ndarray, vocab: list[str], indptr: np.ndarray,
+                 rows: np.ndarray, counts: np.ndarray, weights: np.ndarray, idf: np.ndarray,
+                 revision: int = 0) -> None:
+        self.ids = ids  # int64 (n,), ascending: row -> task id
+        self.vocab = vocab  # column -> term
+        self.indptr = indptr  # int64 (terms + 1,)
+        self.rows = rows  # int32 (nnz,), ascending within a column
+        self.counts = counts  # float32 (nnz,): weighted term counts
+        self.weights = weights  # float32 (nnz,): TF-IDF, rows of unit norm
+        self.idf = idf  # float64 (terms,)
+        self.revision = revision
+        self._columns: dict[str, int] | None = None
+
+    # -- building ------------------------------------------------------------------------
+
+    @classmethod
+    def empty(cls, revision: int = 0) -> LexicalIndex:
+        """An index of no tasks."""
+        return cls(np.zeros(0, np.int64), [], np.zeros(1, np.int64), np.zeros(0, np.int32),
+                   np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros(0), revision)
+
+    @classmethod
+    def build(cls, docs: Iterable[tuple[int, Mapping[str, float]]], revision: int = 0
+              ) -> LexicalIndex:
+        """An index of ``(task id, term counts)`` pairs."""
+        return cls.empty(revision).updated(docs, remove=())
+
+    def updated(self, docs: Iterable[tuple[int, Mapping[str, float]]],
+                remove: Iterable[int] = (), revision: int | None = None) -> LexicalIndex:
+        """A new index: this one without ``remove`` (and without the ids of ``docs``), plus
+        ``docs``; TF-IDF re-fitted over all rows (idf depends on every task)."""
+        from scipy import sparse
+
+        docs = list(docs)
+        gone = np.array(sorted({int(i) for i in remove} | {int(i) for i, _ in docs}),
+                        dtype=np.int64)
+        old = sparse.csc_matrix((self.counts, self.rows, self.indptr),
+                                shape=(len(self.ids), len(self.vocab))).tocsr()
+        keep = ~np.isin(self.ids, gone)
+        old = old[keep]
+        ids = self.ids[keep]
+        vocab = list(self.vocab)
+        column = dict(self.columns)
+        r, c, v = [], [], []
+        for row, (_, terms) in enumerate(docs):
+            for term, count in terms.items():
+                if count <= 0:
+                    continue
+                col = column.get(term)
+                if col is None:
+                    col = column[term] = len(vocab)
+                    vocab.append(term)
+                r.append(row)
+                c.append(col)
+                v.append(count)
+        new = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
+                                shape=(len(docs), len(vocab)))
+        old.resize((old.shape[0], len(vocab)))
+        counts = sparse.vstack([old, new], format="csr")
+        ids = np.concatenate([ids, np.array([i for i, _ in docs], dtype=np.int64)])
+        order = np.argsort(ids, kind="stable")
+        ids, counts = ids[order], counts[order]
+        # Terms no task has any more are dropped, so the vocabulary does not only grow.
+        used = np.flatnonzero(counts.getnnz(axis=0) > 0)
+        if len(used) != len(vocab):
+            counts = counts[:, used]
+            vocab = [vocab[i] for i in used]
+        weights, idf = tfidf(counts)
+        counts_csc = counts.tocsc()
+        counts_csc.sort_indices()
+        weights_csc = weights.tocsc()
+        weights_csc.sort_indices()
+        return LexicalIndex(ids, vocab, counts_csc.indptr.astype(np.int64),
+                            counts_csc.indices.astype(np.int32),
+                            counts_csc.data.astype(np.float32),
+                            weights_csc.data.astype(np.float32), idf,
+                            self.revision if revision is None else revision)
+
+    # -- reading -------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __contains__(self, task_id: object) -> bool:
+        if not isinstance(task_id, int | np.integer):
+            return False
+        at = int(np.searchsorted(self.ids, task_id))
+        return at < len(self.ids) and int(self.ids[at]) == task_id
+
+    @property
+    def columns(self) -> dict[str, int]:
+        """Term -> column."""
+        if self._columns is None:
+            self._columns = {t: i for i, t in enumerate(self.vocab)}
+        return self._columns
+
+    @property
+    def postings(self) -> int:
+        """Number of stored (task, term) pairs."""
+        return len(self.rows)
+
+    def query(self, terms: Mapping[str, float]) -> QueryVector:
+        """The TF-IDF vector of a query's term counts, as the index weighs its rows
+        (sublinear tf, this index's idf, unit norm; unknown terms dropped)."""
+        columns = self.columns
+        cols, tfs, unknown = [], [], 0
+        for term, count in terms.items():
+            col = columns.get(term)
+            if col is None:
+                unknown += 1
+            elif count > 0:
+                cols.append(col)
+                tfs.append(count)
+        if not cols:
+            return QueryVector(np.zeros(0, np.int64), np.zeros(0), unknown)
+        c = np.array(cols, dtype=np.int64)
+        w = (1.0 + np.log(np.array(tfs, dtype=np.float64))) * self.idf[c]
+        order = np.argsort(c)
+        c, w = c[order], w[order]
+        return QueryVector(c, w / float(np.linalg.norm(w)), unknown)
+
+    def scores(self, q: QueryVector) -> np.ndarray:
+        """The cosine of every row with the query, ``(n,)`` in row order."""
+        out = np.zeros(len(self.ids), dtype=np.float64)
+        if q.empty:
+            return out
+        starts, ends = self.indptr[q.columns], self.indptr[q.columns + 1]
+        lengths = ends - starts
+        if lengths.sum() == 0:
+            return out
+        at = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        pos = np.arange(int(lengths.sum())) + at
+        contrib = self.weights[pos].astype(np.float64) * np.repeat(q.weights, lengths)
+        return np.bincount(self.rows[pos], weights=contrib, minlength=len(self.ids))
+
+    def search(self, q: QueryVector, k: int, *, exclude: Iterable[int] = (),
+               allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` best task ids and their cosines, best first (ties: lower id first);
+        tasks with no shared term are not answers."""
+        s = self.scores(q)
+        mask = s > 0
+        banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
+        if len(banned):
+            mask &= ~np.isin(self.ids, banned)
+        if allow is not None:
+            mask &= np.isin(self.ids, allow)
+        rows = np.flatnonzero(mask)
+        if len(rows) > k:
+            part = np.argpartition(-s[rows], k - 1)[:k]
+            rows = rows[part]
+        rows = rows[np.lexsort((self.ids[rows], -s[rows]))]
+        return self.ids[rows], s[rows]
+
+    def rank_of(self, q: QueryVector, task_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The cosine of some tasks with the query and their ranks among all tasks
+        (1 = best; a task not in the index gets score 0 and rank 0)."""
+        s = self.scores(q)
+        out_s = np.zeros(len(task_ids))
+        out_r = np.zeros(len(task_ids), dtype=np.int64)
+        for j, tid in enumerate(task_ids):
+            at = int(np.searchsorted(self.ids, tid))
+            if at < len(self.ids) and int(self.ids[at]) == tid:
+                out_s[j] = s[at]
+                out_r[j] = 1 + int(np.sum(s > s[at]))
+        return out_s, out_r
+
+    def row_terms(self, task_id: int) -> dict[int, float]:
+        """Column -> TF-IDF weight of one task's row (a scan over all postings: for
+        explanations, not hot loops)."""
+        at = int(np.searchsorted(self.ids, task_id))
+        if at >= len(self.ids) or int(self.ids[at]) != task_id:
+            return {}
+        pos = np.flatnonzero(self.rows == at)
+        cols = np.searchsorted(self.indptr, pos, side="right") - 1
+        return {int(c): float(self.weights[p]) for c, p in zip(cols, pos, strict=True)}
+
+    def row_vector(self, task_id: int) -> QueryVector:
+        """A stored task's own TF-IDF vector (as a query)."""
+        terms = self.row_terms(task_id)
+        cols = np.array(sorted(terms), dtype=np.int64)
+        return QueryVector(cols, np.array([terms[c] for c in cols.tolist()]))
+
+    def shared_terms(self, q: QueryVector, task_id: int, top: int = 8
+                     ) -> list[tuple[str, float]]:
+        """The terms query and task share, by their part of the cosine, largest first."""
+        out = []
+        at = int(np.searchsorted(self.ids, task_id))
+        if at >= len(self.ids) or int(self.ids[at]) != task_id:
+            return []
+        for col, qw in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
+            lo, hi = int(self.indptr[col]), int(self.indptr[col + 1])
+            j = lo + int(np.searchsorted(self.rows[lo:hi], at))
+            if j < hi and int(self.rows[j]) == at:
+                out.append((self.vocab[col], qw * float(self.weights[j])))
+        out.sort(key=lambda x: -x[1])
+        return out[:top]
+
+    # -- files ---------------------------------------------------------------------------
+
+    def manifest(self) -> LexicalManifest:
+        """This index's manifest."""
+        return LexicalManifest(self.revision, len(self.ids), len(self.vocab), self.postings)
+
+    def save(self, path: Path) -> None:
+        """Manifest, vocabulary and arrays as one file, written atomically."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        vocab = "\n".join(self.vocab).encode("utf-8")
+        arrays = [self.ids.astype("<i8"), self.indptr.astype("<i8"), self.idf.astype("<f8"),
+                  self.rows.astype("<i4"), self.counts.astype("<f4"),
+                  self.weights.astype("<f4")]
+        head = json.dumps({"manifest": asdict(self.manifest()), "vocab_bytes": len(vocab),
+                           "lengths": [len(a) for a in arrays]}).encode()
+        parts = [_MAGIC, np.array([len(head)], dtype="<i8").tobytes(), head, vocab]
+        parts += [a.tobytes() for a in arrays]
+        _atomic_write(path, b"".join(parts))
+
+    @classmethod
+    def load(cls, path: Path) -> LexicalIndex:
+        """Read a file written by :meth:`save`; ValueError when anything is off."""
+        try:
+            raw = path.read_bytes()
+            if not raw.startswith(_MAGIC):
+                raise ValueError("not a taskkb lexical index file")
+            at = len(_MAGIC)
+            (head_len,) = np.frombuffer(raw[at : at + 8], dtype="<i8")
+            at += 8
+            head = json.loads(raw[at : at + int(head_len)])
+            at += int(head_len)
+            manifest = LexicalManifest(**head["manifest"])
+            vocab_bytes = int(head["vocab_bytes"])
+            text = raw[at : at + vocab_bytes].decode("utf-8")
+            vocab = text.split("\n") if text else []
+            at += vocab_bytes
+            arrays = []
+            for dtype, n in zip(("<i8", "<i8", "<f8", "<i4", "<f4", "<f4"), head["lengths"],
+                                strict=True):
+                size = np.dtype(dtype).itemsize * int(n)
+                if at + size > len(raw):
+                    raise ValueError("truncated")
+                arrays.append(np.frombuffer(raw, dtype=dtype, count=int(n), offset=at))
+                at += size
+        except (OSError, ValueError, TypeError, KeyError, UnicodeDecodeError) as exc:
+            raise ValueError(f"unreadable lexical index {path}: {exc}") from None
+        ids, indptr, idf, rows, counts, weights = arrays
+        if (manifest.version != MANIFEST_VERSION or len(ids) != manifest.count
+                or len(vocab) != manifest.terms or len(indptr) != len(vocab) + 1
+                or len(rows) != manifest.postings or len(idf) != len(vocab)
+                or len(counts) != len(rows) or len(weights) != len(rows)
+                or (len(indptr) and int(indptr[-1]) != len(rows))):
+            raise ValueError(f"lexical index {path}: inconsistent ({manifest})")
+        return cls(ids.astype(np.int64), vocab, indptr.astype(np.int64), rows, counts,
+                   weights, idf.astype(np.float64), manifest.revision)
+
+
+def tfidf(counts):  # scipy CSR in, (CSR, idf) out
+    """scikit-learn's TF-IDF of a count matrix (sublinear tf, smooth idf, l2 rows)."""
+    from sklearn.feature_extraction.text import TfidfTransformer
+
+    if counts.shape[0] == 0 or counts.shape[1] == 0:
+        return counts.astype(np.float64), np.zeros(counts.shape[1])
+    transformer = TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")
+    weights = transformer.fit_transform(counts)
+    return weights.tocsr(), np.asarray(transformer.idf_, dtype=np.float64)
+
+
+__all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "tfidf"]
