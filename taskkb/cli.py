@@ -13,6 +13,8 @@ from taskkb import __version__
 from taskkb.errors import TaskKBError
 
 METHOD_CHOICE = click.Choice(["word", "sentence", "typed"])
+INDEX_CHOICE = click.Choice(["word", "sentence", "typed", "lexical"])
+DEFAULT_SEARCH = "word"  # taskkb.kb.DEFAULT_SEARCH (not imported: the CLI starts fast)
 
 
 class _Group(click.Group):
@@ -193,15 +195,22 @@ class _NullBar:
 @click.option("--id", "task_id", type=int, help="Query by a stored task's id.")
 @click.option("--text", help="Query by free text, e.g. 'pick up the cup and pour water'.")
 @click.option("-k", "k", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--method", default=DEFAULT_SEARCH, show_default=True, metavar="METHOD",
+              help="hybrid, lexical (TF-IDF over every text field), or a dense method "
+                   "(the paper's vectors): word, sentence, typed.")
+@click.option("--dense", type=METHOD_CHOICE, default="word", show_default=True,
+              help="The dense method inside --method hybrid.")
 @click.option("--measure", type=click.Choice(["angular", "magnitude"]), default="angular",
               show_default=True, help="Rank by Eq. (4), or re-rank by Eq. (5).")
 @click.option("--category", help="Only answers of this category.")
+@click.option("--explain", is_flag=True,
+              help="Say why each task came back: shared terms, actions, sub-trees, and each "
+                   "signal's score and rank.")
 @click.option("--json", "as_json", is_flag=True, help="A JSON list on stdout.")
 @click.pass_context
 def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
-            task_id: int | None, text: str | None, k: int, method: str, measure: str,
-            category: str | None, as_json: bool) -> None:
+            task_id: int | None, text: str | None, k: int, method: str, dense: str,
+            measure: str, category: str | None, explain: bool, as_json: bool) -> None:
     """The stored tasks most like a tree file, a stored task or a text.
 
     The query task itself is never among the answers.
@@ -210,7 +219,7 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
     Example:
       taskkb similar corpus/test/cooking/c11_cut_apple.xml -k 5
       taskkb similar --id 12 --measure magnitude
-      taskkb similar --text "pick up the cup and pour water" --category cooking
+      taskkb similar --text "pick up the cup and pour water" --method hybrid --explain
     """
     from taskkb.api import pick_tree
 
@@ -218,7 +227,7 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
     if sum(given) != 1:
         raise click.UsageError("give exactly one query: a tree file, --id N or --text TEXT")
     results = None
-    if task_id is not None and category is None:
+    if task_id is not None and category is None and not explain:
         from taskkb.quick import similar_by_id  # no SQLAlchemy when the index is current
 
         root = ctx.find_root().obj
@@ -228,23 +237,36 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
         query = pick_tree(query_file, tree_id) if query_file else task_id \
             if task_id is not None else text
         results = _kb(ctx).similar(query, k, method=method, measure=measure,
-                                   category=category)
+                                   category=category, explain=explain, dense=dense)
     if as_json:
         click.echo(json.dumps([{"rank": r.rank, "id": r.id, "tree": r.tree,
                                 "category": r.category, "score": r.score,
-                                "angular": r.angular, "magnitude": r.magnitude}
+                                "angular": r.angular, "magnitude": r.magnitude,
+                                **({"explain": r.explain} if explain else {})}
                                for r in results]))
         return
-    header = ["rank", "id", "tree", "category", "angular"]
+    fused = method in ("hybrid", "lexical") and measure != "magnitude"
+    header = ["rank", "id", "tree", "category", "score" if fused else "angular"]
     if measure == "magnitude":
         header.append("magnitude")
     rows = []
     for r in results:
-        row = [str(r.rank), str(r.id), r.tree, r.category or "-", f"{r.angular:.4f}"]
+        row = [str(r.rank), str(r.id), r.tree, r.category or "-",
+               f"{r.score if fused else r.angular:.4f}"]
         if measure == "magnitude":
-            row.append(f"{r.magnitude:.4f}")
+            row.append(f"{r.magnitude:.4f}" if r.magnitude is not None else "-")
         rows.append(row)
     _table(rows, header)
+    if explain:
+        for r in results:
+            click.echo(f"\n{r.rank}. {r.tree} (id {r.id})")
+            info = r.explain or {}
+            for name, sig in info.get("signals", {}).items():
+                click.echo(f"   {name:<9} score {sig['score']:.4f}  rank {sig['rank']}")
+            terms = ", ".join(t["term"] for t in info.get("shared_terms", []))
+            click.echo(f"   terms     {terms or '-'}")
+            click.echo(f"   actions   {', '.join(info.get('shared_actions', [])) or '-'}")
+            click.echo(f"   sub-trees {', '.join(info.get('shared_subtrees', [])) or '-'}")
 
 
 def _query_tree(ctx: click.Context, ref: str, tree_id: str | None = None):
@@ -498,11 +520,11 @@ def plot_pca(ctx: click.Context, out: str, method: str, categories: tuple[str, .
 
 @cli.group()
 def index() -> None:
-    """The FAISS indexes derived from the database."""
+    """The FAISS and lexical indexes derived from the database."""
 
 
 @index.command("rebuild")
-@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--method", type=INDEX_CHOICE, default="word", show_default=True)
 @click.pass_context
 def index_rebuild(ctx: click.Context, method: str) -> None:
     """Build a method's index again from the database.
@@ -511,12 +533,16 @@ def index_rebuild(ctx: click.Context, method: str) -> None:
     Example:
       taskkb --index hnsw index rebuild --method word
     """
+    if method == "lexical":
+        lexical = _kb(ctx).rebuild_lexical()
+        click.echo(f"lexical index rebuilt: {len(lexical)} tasks, {len(lexical.vocab)} terms")
+        return
     built = _kb(ctx).rebuild_index(method)
     click.echo(f"{method} index rebuilt: {len(built)} vectors")
 
 
 @index.command("check")
-@click.option("--method", type=METHOD_CHOICE, default="word", show_default=True)
+@click.option("--method", type=INDEX_CHOICE, default="word", show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.pass_context
 def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
@@ -528,7 +554,8 @@ def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
     Example:
       taskkb index check --method word
     """
-    report = _kb(ctx).check_index(method)
+    kb = _kb(ctx)
+    report = kb.check_lexical() if method == "lexical" else kb.check_index(method)
     if as_json:
         click.echo(json.dumps(report))
     else:
