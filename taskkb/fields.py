@@ -7,7 +7,7 @@ terms count; chosen on the dev corpora, see docs/methods.md):
 ========================  ======  ======================================================
 field                     weight  what
 ========================  ======  ======================================================
-``leaf``                  1       words of action, condition and SubTree IDs (split as
+``leaf``                  2       words of action, condition and SubTree IDs (split as
                                   :mod:`taskkb.text` splits IDs)
 ``whole``                 1       each of those IDs whole (``computepathtopose``), so an
                                   exact node matches more than its words do
@@ -46,7 +46,7 @@ FIELDS_VERSION = 1
 rebuilt."""
 
 FIELD_WEIGHTS: Mapping[str, int] = {
-    "leaf": 1, "whole": 1, "control": 1, "tree": 1, "name": 1, "port": 1, "key": 1,
+    "leaf": 2, "whole": 1, "control": 1, "tree": 1, "name": 1, "port": 1, "key": 1,
     "description": 1, "comment": 1,
 }
 DESCRIPTION_KEYS = frozenset({"_description", "description", "_doc", "doc", "_comment",

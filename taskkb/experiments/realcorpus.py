@@ -438,13 +438,16 @@ def render_section(results: dict[str, Any]) -> str:
 
 
 def write_section(results: dict[str, Any], docs_path: Path) -> None:
-    """Put the section into ``docs_path`` (docs/results.md): replace what is under its
-    heading up to the next ``## `` heading, or append it at the end."""
-    path = Path(docs_path)
+    """Put the section into ``docs_path`` (docs/results.md)."""
+    replace_section(Path(docs_path), SECTION, render_section(results))
+
+
+def replace_section(path: Path, heading: str, section: str) -> None:
+    """Replace what is under ``heading`` in a markdown file up to the next ``## `` heading
+    with ``section``, or append it at the end."""
     text = path.read_text(encoding="utf-8") if path.exists() else ""
-    section = render_section(results)
     lines = text.splitlines(keepends=True)
-    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == SECTION), None)
+    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == heading), None)
     if start is None:
         sep = "" if not text or text.endswith("\n\n") else ("\n" if text.endswith("\n")
                                                              else "\n\n")
@@ -468,6 +471,7 @@ __all__ = [
     "load_ghzouli",
     "load_separation",
     "render_section",
+    "replace_section",
     "repo_of",
     "retrieval_scores",
     "separation_scores",
