@@ -599,11 +599,17 @@ def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
     if corpora_dir:
         from taskkb.experiments.realcorpus import evaluate_real_corpora, write_section
 
+        from taskkb.experiments import retrieval
+
         results = evaluate_real_corpora(Path(corpora_dir))
         (Path(out_dir) / "realcorpus.json").write_text(json.dumps(results, indent=1,
                                                                   default=str))
+        searched = retrieval.evaluate(Path(corpora_dir))
+        (Path(out_dir) / "retrieval.json").write_text(json.dumps(searched, indent=1,
+                                                                 default=str))
         if docs is not None:
             write_section(results, docs)
+            retrieval.write_section(searched, docs)
     click.echo(f"results and figures written to {out_dir}"
                + (f"; comparison with the paper in {docs}" if docs else ""))
 
