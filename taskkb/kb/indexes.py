@@ -1,0 +1,293 @@
+"""The knowledge base's derived indexes: FAISS per method, the lexical index; each
+caught up with the store by revision."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from taskkb.errors import TaskKBError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from taskkb.index import VectorIndex
+    from taskkb.lexical import LexicalIndex
+
+
+
+from taskkb.kb.common import (  # noqa: F401
+    COLLECT_EVERY,
+    DEFAULT_BATCH,
+    DEFAULT_SEARCH,
+    DENSE_FOR_HYBRID,
+    MANIFEST_NAME,
+    MAX_RESOLVE_ROUNDS,
+    RERANK_POOL,
+    SEARCH_METHODS,
+    IngestReport,
+    Measure,
+    Result,
+    _Pending,
+    subtree_ids,
+    unlink,
+    unresolved_ids,
+)
+
+
+@dataclass
+class _LiveIndex:
+    """An index held in memory with the store revision it reflects."""
+
+    index: VectorIndex
+    revision: int
+    model_id: int
+    path: Path | None
+
+
+
+class IndexesMixin:
+    """The FAISS and lexical indexes of a :class:`~taskkb.kb.KnowledgeBase`."""
+
+    # -- indexes -----------------------------------------------------------------------
+
+    def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
+        from taskkb.location import index_dir_of, index_file
+
+        if self._index_dir is not None:
+            base = self._index_dir
+        else:
+            from sqlalchemy.engine import make_url
+
+            url = make_url(self.store.url)
+            if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
+                base = index_dir_of(Path(url.database))
+            elif url.get_backend_name() == "sqlite":
+                return None  # in-memory database: in-memory index
+            else:
+                import platformdirs
+
+                digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
+                base = Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
+        return index_file(base, name, model_name, checksum, self.index_kind)
+
+    def sync_index(self, name: str = "word", *, save: bool = False) -> VectorIndex:
+        """The index of a method, caught up with the store (any process's writes)."""
+        from taskkb.index import Manifest, VectorIndex
+
+        method = self.method(name)
+        identity = method.identity
+        live = self._indexes.get(name)
+        revision = self.store.revision()
+        if live is not None and live.revision == revision:
+            return live.index
+        model = self.store.get_or_create_model(identity)
+        path = self._index_path(name, identity.name, identity.checksum)
+        model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
+        if live is None and path is not None and path.exists():
+            try:
+                index, manifest = VectorIndex.load(path)
+                if (manifest.method, manifest.model, manifest.kind) == (
+                    name, model_key, self.index_kind
+                ):
+                    live = _LiveIndex(index, manifest.revision, model.id, path)
+            except ValueError:
+                live = None  # unreadable or truncated: rebuilt below
+        changed = False
+        if live is not None and live.revision != revision:
+            changed = self._catch_up(live, name)
+        if live is None:
+            live = self._rebuild(name, model.id, identity.dim, path)
+            changed = True
+        self._indexes[name] = live
+        if (save or changed) and path is not None:
+            manifest = Manifest(self.index_kind, name, model_key, identity.dim,
+                                len(live.index), live.index.max_id, live.revision)
+            # A read-only location: the index stays in memory; nothing is lost.
+            with contextlib.suppress(OSError):
+                live.index.save(path, manifest)
+        return live.index
+
+    def vectors(self, name: str = "word") -> tuple[np.ndarray, np.ndarray]:
+        """Every stored vector of a method: ``(task ids, (n, dim) float32)``."""
+        import numpy as np
+
+        model = self.store.get_or_create_model(self.method(name).identity)
+        ids, chunks = [], []
+        for chunk_ids, chunk in self.store.iter_embeddings(name, model.id):
+            ids.append(chunk_ids)
+            chunks.append(chunk)
+        if not ids:
+            raise TaskKBError(f"the knowledge base has no {name!r} vectors yet")
+        return np.concatenate(ids), np.vstack(chunks)
+
+    def rebuild_index(self, name: str = "word") -> VectorIndex:
+        """Throw the index of a method away and build it again from the database."""
+        self._indexes.pop(name, None)
+        identity = self.method(name).identity
+        path = self._index_path(name, identity.name, identity.checksum)
+        if path is not None:
+            path.unlink(missing_ok=True)
+        return self.sync_index(name, save=True)
+
+    def check_index(self, name: str = "word") -> dict[str, Any]:
+        """Compare a method's index file with the database, changing nothing."""
+        from taskkb.index import VectorIndex
+
+        identity = self.method(name).identity
+        path = self._index_path(name, identity.name, identity.checksum)
+        with self.store.snapshot() as r:
+            model = r.find_model(identity)
+            stored = r.embedding_stats(name, model.id).count if model else 0
+        out: dict[str, Any] = {"method": name, "model": identity.name, "path": str(path),
+                               "vectors_in_db": stored, "revision_db": self.store.revision(),
+                               "vectors_in_index": None, "revision_index": None}
+        if path is None or not path.exists():
+            out["status"] = "missing"
+            return out
+        try:
+            index, manifest = VectorIndex.load(path)
+        except ValueError as exc:
+            out["status"] = f"unreadable ({exc})"
+            return out
+        out["vectors_in_index"] = len(index)
+        out["revision_index"] = manifest.revision
+        model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
+        if manifest.model != model_key or manifest.kind != self.index_kind:
+            out["status"] = "other model or kind"
+        elif manifest.revision != out["revision_db"] or len(index) != stored:
+            out["status"] = "behind the database"
+        else:
+            out["status"] = "ok"
+        return out
+
+    def _rebuild(self, name: str, model_id: int, dim: int, path: Path | None) -> _LiveIndex:
+        from taskkb.index import VectorIndex
+
+        index = VectorIndex(dim, self.index_kind)
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            for ids, vectors in r.iter_embeddings(name, model_id):
+                index.add(ids, vectors)
+        return _LiveIndex(index, revision, model_id, path)
+
+    def _catch_up(self, live: _LiveIndex, name: str) -> bool:
+        """Apply the store's changes since the index's revision; rebuild when that fails."""
+        index = live.index
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            gone = r.removed_since(live.revision)
+            chunks = list(r.iter_embeddings(name, live.model_id, since=live.revision))
+            expected = r.embedding_stats(name, live.model_id).count
+        import numpy as np
+
+        stale = np.concatenate([gone, *(ids for ids, _ in chunks)]) if chunks else gone
+        present = [i for i in set(stale.tolist()) if i in index]
+        if present and not index.remove(present):
+            rebuilt = self._rebuild(name, live.model_id, index.dim, live.path)
+            live.index, live.revision = rebuilt.index, rebuilt.revision
+            return True
+        for ids, vectors in chunks:
+            index.add(ids, vectors)
+        live.revision = revision
+        if len(index) != expected:  # anything unexpected: the store is the truth
+            rebuilt = self._rebuild(name, live.model_id, index.dim, live.path)
+            live.index, live.revision = rebuilt.index, rebuilt.revision
+        return True
+
+    # -- the lexical index --------------------------------------------------------------
+
+    def _lexical_path(self) -> Path | None:
+        from taskkb.fields import FIELDS_VERSION
+
+        word = self._index_path("word", "x", "x" * 12)  # the index directory, or None
+        return None if word is None else word.parent / f"lexical-v{FIELDS_VERSION}.idx"
+
+    def sync_lexical(self, *, save: bool = False) -> LexicalIndex:
+        """The lexical index, caught up with the store (any process's writes)."""
+        from taskkb.lexical import LexicalIndex
+
+        revision = self.store.revision()
+        live = self._lexical
+        if live is not None and live.revision == revision:
+            return live
+        path = self._lexical_path()
+        if live is None and path is not None and path.exists():
+            try:
+                live = LexicalIndex.load(path)
+            except ValueError:
+                live = None  # unreadable or truncated: rebuilt below
+        changed = False
+        if live is not None and live.revision != revision:
+            live, changed = self._lexical_catch_up(live), True
+        if live is None:
+            live, changed = self._lexical_build(), True
+        self._lexical = live
+        if (save or changed) and path is not None:
+            with contextlib.suppress(OSError):  # a read-only location: kept in memory
+                live.save(path)
+        return live
+
+    def _lexical_docs(self, r: Any, task_ids: Sequence[int] | None = None
+                      ) -> Iterator[tuple[int, Mapping[str, float]]]:
+        from taskkb.fields import stored_terms
+
+        for page in r.text_rows(task_ids):
+            for task_id, tree_id, canonical, xml, is_main in page:
+                yield task_id, stored_terms(tree_id, canonical, xml, is_main)
+
+    def _lexical_build(self) -> LexicalIndex:
+        from taskkb.lexical import LexicalIndex
+
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            return LexicalIndex.build(self._lexical_docs(r), revision)
+
+    def _lexical_catch_up(self, live: LexicalIndex) -> LexicalIndex:
+        """Apply the store's changes since the index's revision; rebuild when that fails."""
+        import numpy as np
+
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            changed = np.union1d(r.removed_since(live.revision), r.written_since(live.revision))
+            fresh = list(self._lexical_docs(r, changed.tolist()))
+            expected = r.count()
+        updated = live.updated(fresh, remove=changed.tolist(), revision=revision)
+        if len(updated) != expected:  # anything unexpected: the store is the truth
+            return self._lexical_build()
+        return updated
+
+    def rebuild_lexical(self) -> LexicalIndex:
+        """Throw the lexical index away and build it again from the database."""
+        self._lexical = None
+        path = self._lexical_path()
+        if path is not None:
+            path.unlink(missing_ok=True)
+        return self.sync_lexical(save=True)
+
+    def check_lexical(self) -> dict[str, Any]:
+        """Compare the lexical index file with the database, changing nothing."""
+        from taskkb.lexical import LexicalIndex
+
+        path = self._lexical_path()
+        out: dict[str, Any] = {"method": "lexical", "path": str(path),
+                               "tasks_in_db": self.count(), "revision_db": self.store.revision(),
+                               "tasks_in_index": None, "revision_index": None}
+        if path is None or not path.exists():
+            out["status"] = "missing"
+            return out
+        try:
+            index = LexicalIndex.load(path)
+        except ValueError as exc:
+            out["status"] = f"unreadable ({exc})"
+            return out
+        out["tasks_in_index"] = len(index)
+        out["revision_index"] = index.revision
+        ok = index.revision == out["revision_db"] and len(index) == out["tasks_in_db"]
+        out["status"] = "ok" if ok else "behind the database"
+        return out
+

@@ -1,0 +1,381 @@
+"""The knowledge base's queries: dense, lexical and hybrid search, and explanations."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
+
+from taskkb.errors import TaskKBError
+from taskkb.tree import Tree
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from taskkb.index import VectorIndex
+    from taskkb.lexical import QueryVector
+
+
+
+from taskkb.kb.common import (  # noqa: F401
+    COLLECT_EVERY,
+    DEFAULT_BATCH,
+    DEFAULT_SEARCH,
+    DENSE_FOR_HYBRID,
+    MANIFEST_NAME,
+    MAX_RESOLVE_ROUNDS,
+    RERANK_POOL,
+    SEARCH_METHODS,
+    IngestReport,
+    Measure,
+    Result,
+    _Pending,
+    subtree_ids,
+    unlink,
+    unresolved_ids,
+)
+
+
+class QueriesMixin:
+    """The queries of a :class:`~taskkb.kb.KnowledgeBase`."""
+
+    # -- queries -----------------------------------------------------------------------
+
+    def query_vector(
+        self, query: Tree | int | str, method: str = "word"
+    ) -> tuple[np.ndarray, int | None]:
+        """The vector of a query and the stored task it is (to leave out of the answers).
+
+        ``query`` is a tree, a stored task id, or free text (a phrase such as "pick up the
+        cup and pour water": one action node's words for ``word``, a sentence for
+        ``sentence``).
+        """
+        import numpy as np
+
+        m = self.method(method)
+        if isinstance(query, int):
+            model = self.store.get_or_create_model(m.identity)
+            ids, vectors = self.store.get_embeddings(method, model.id, [query])
+            if len(ids) == 0:
+                self.get(query)  # unknown id: the user's mistake
+                raise TaskKBError(f"task {query} has no {method!r} embedding; ingest it with "
+                                  f"--method {method}")
+            return vectors[0], query
+        if isinstance(query, Tree):
+            resolved = self._resolve_for_query(query)
+            vector = m.embed([resolved]).vectors[0]
+            same = self.store.ids_by_content_hash([resolved.content_hash])
+            return vector, same.get(resolved.content_hash)
+        text = str(query).strip()
+        if not text:
+            raise TaskKBError("empty query text")
+        return np.asarray(m.embed_text([text])[0], dtype=np.float32), None
+
+    def _resolve_for_query(self, tree: Tree) -> Tree:
+        from taskkb.formats import resolve_subtrees
+
+        wanted = unresolved_ids(tree)
+        if not wanted:
+            return tree
+        library = {}
+        for ref in wanted:
+            stored = self.store.tasks_by_tree_id(ref)
+            if stored:
+                library[ref] = stored[-1].tree()
+        return resolve_subtrees([tree], library).trees[0] if library else tree
+
+    def similar(
+        self,
+        query: Tree | int | str,
+        k: int = 10,
+        *,
+        method: str = DEFAULT_SEARCH,
+        measure: Measure = "angular",
+        category: str | None = None,
+        explain: bool = False,
+        dense: str = DENSE_FOR_HYBRID,
+    ) -> list[Result]:
+        """The stored tasks most like ``query`` (a tree, a task id or text), best first.
+
+        ``method`` is a dense method (``word``, ``typed``, ``sentence``: the paper's
+        vectors), ``lexical`` (TF-IDF over every text field, :mod:`taskkb.lexical`) or
+        ``hybrid`` (both, fused: :mod:`taskkb.hybrid`; ``dense`` names its dense method).
+        ``measure="angular"`` ranks by Eq. (4). ``measure="magnitude"`` takes the
+        ``RERANK_POOL * k`` best and re-ranks them by Eq. (5) of the dense vectors, ties
+        broken by the first ranking: magnitude alone would match any tree of similar size,
+        so it refines the neighbourhood rather than replacing it. The query task is never
+        an answer. ``explain=True`` fills each result's ``explain``.
+        """
+        if method not in SEARCH_METHODS:
+            raise TaskKBError(f"unknown method {method!r}: choose one of "
+                              f"{', '.join(SEARCH_METHODS)}")
+        if measure not in ("angular", "magnitude"):
+            raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
+        if k < 1:
+            raise TaskKBError("k must be at least 1")
+        if isinstance(query, str):
+            query = _checked_text(query)
+        if method in ("lexical", "hybrid"):
+            return self._similar_fused(query, k, method, measure, category, explain, dense)
+        vector, own = self.query_vector(query, method)
+        if isinstance(query, str) and not vector.any() and method != "sentence":
+            raise TaskKBError("no word of the query is known to the word model; try "
+                              "--method hybrid or other words")
+        results = self.search_vector(vector, k, method=method, measure=measure,
+                                     category=category, exclude=() if own is None else (own,))
+        if explain:
+            results = self._explained(results, query, method, dense=method, vector=vector)
+        return results
+
+    def _lexical_query(self, query: Tree | int | str) -> tuple[QueryVector, Tree | None]:
+        """The lexical query vector, and the query tree when there is one."""
+        from taskkb.fields import text_terms, tree_terms
+
+        lexical = self.sync_lexical()
+        if isinstance(query, int):
+            self.get(query)  # an unknown id is the user's mistake
+            return lexical.row_vector(query), self.get(query).tree()
+        if isinstance(query, Tree):
+            resolved = self._resolve_for_query(query)
+            return lexical.query(tree_terms(resolved)), resolved
+        return lexical.query(text_terms(query)), None
+
+    def _similar_fused(self, query: Tree | int | str, k: int, method: str, measure: Measure,
+                       category: str | None, explain: bool, dense: str) -> list[Result]:
+        import numpy as np
+
+        from taskkb import hybrid
+
+        if dense not in ("word", "typed", "sentence"):
+            raise TaskKBError(f"unknown dense method {dense!r}: word, typed or sentence")
+        if self.count() == 0:
+            raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' first")
+        if method == "lexical" and measure == "magnitude":
+            raise TaskKBError("--measure magnitude needs a dense vector: use --method hybrid "
+                              "or a dense method")
+        q, _ = self._lexical_query(query)
+        lexical = self.sync_lexical()
+        own = query if isinstance(query, int) else None
+        if isinstance(query, Tree):
+            same = self.store.ids_by_content_hash([self._resolve_for_query(query).content_hash])
+            own = next(iter(same.values()), None)
+        exclude = () if own is None else (own,)
+        allow = self._category_ids(category)
+        pool = k * RERANK_POOL if measure == "magnitude" else k
+        if method == "lexical":
+            if q.empty:
+                raise TaskKBError("no term of the query occurs in any stored task")
+            ids, scores = lexical.search(q, pool, exclude=exclude, allow=allow)
+            fused = [hybrid.Fused(int(i), float(sc), float(sc), 0.0)
+                     for i, sc in zip(ids, scores, strict=True)]
+            index, vector = None, None
+        else:
+            vector, _ = self.query_vector(query, dense)
+            index = self.sync_index(dense)
+            if q.empty and not np.asarray(vector).any():
+                raise TaskKBError("nothing in the query is known: no term occurs in a stored "
+                                  "task and no word has a vector")
+            alpha = hybrid.ALPHA_TEXT if isinstance(query, str) else hybrid.ALPHA_TREE
+            fused = hybrid.fuse(lexical, q, index, np.asarray(vector), pool, alpha,
+                                exclude=exclude, allow=allow,
+                                pool=max(hybrid.POOL, pool))
+        return self._fused_results(fused, k, method, measure, index, vector, query, explain,
+                                   dense)
+
+    def _category_ids(self, category: str | None) -> np.ndarray | None:
+        import numpy as np
+
+        if category is None:
+            return None
+        allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+        if len(allow) == 0:
+            raise TaskKBError(f"no task has category {category!r}")
+        return allow
+
+    def _fused_results(self, fused: list, k: int, method: str, measure: Measure,
+                       index: VectorIndex | None, vector: np.ndarray | None,
+                       query: Tree | int | str, explain: bool, dense: str) -> list[Result]:
+        import numpy as np
+
+        from taskkb.similarity import angular_from_cosine
+
+        ids = [f.task_id for f in fused]
+        magnitude: dict[int, float | None] = dict.fromkeys(ids)
+        if index is not None and vector is not None:
+            qnorm = float(np.linalg.norm(vector))
+            norms = index.norm_of(np.array(ids, dtype=np.int64))
+            for tid, n in zip(ids, norms.tolist(), strict=True):
+                biggest = max(n, qnorm)
+                magnitude[tid] = 1 - abs(n - qnorm) / biggest if biggest > 0 else 1.0
+        if measure == "magnitude":
+            order = sorted(range(len(fused)), key=lambda i: (-(magnitude[ids[i]] or 0.0), i))
+            fused = [fused[i] for i in order[:k]]
+        fused = fused[:k]
+        rows = {t.id: t for t in self.store.get_task_summaries([f.task_id for f in fused])}
+        results = []
+        for f in fused:
+            task = rows.get(f.task_id)
+            if task is None:
+                continue  # removed by another process since the index was caught up
+            cos = f.dense if method == "hybrid" else f.lexical
+            score = magnitude[f.task_id] if measure == "magnitude" else f.score
+            results.append(Result(len(results) + 1, task.id, task.tree_id, task.category,
+                                  float(score), float(angular_from_cosine(np.array(cos))),
+                                  magnitude[f.task_id], task.source))
+        if explain:
+            results = self._explained(results, query, method, dense=dense, vector=vector)
+        return results
+
+    def _explained(self, results: list[Result], query: Tree | int | str, method: str, *,
+                   dense: str, vector: np.ndarray | None) -> list[Result]:
+        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`)."""
+        import dataclasses
+
+        import numpy as np
+
+        from taskkb import hybrid
+        from taskkb.fields import surface_forms, tree_surface_forms
+        from taskkb.similarity import angular_from_cosine
+
+        if not results:
+            return results
+        q, qtree = self._lexical_query(query)
+        lexical = self.sync_lexical()
+        ids = [r.id for r in results]
+        lex_scores, lex_ranks = lexical.rank_of(q, ids)
+        dense_part: dict[int, tuple[float, int]] = {}
+        if vector is None and method != "lexical":
+            vector, _ = self.query_vector(query, dense)
+        if vector is not None and np.asarray(vector).any():
+            index = self.sync_index(dense)
+            everything = index.search(np.asarray(vector)[None, :], len(index))[0]
+            position = {int(i): n + 1 for n, i in enumerate(everything.ids.tolist())}
+            for i, c in zip(everything.ids.tolist(), everything.cosine.tolist(), strict=True):
+                if i in ids:
+                    dense_part[int(i)] = (float(c), position[int(i)])
+        forms = (surface_forms(query) if isinstance(query, str)
+                 else tree_surface_forms(qtree) if qtree is not None else {})
+        q_actions = _leaf_ids(qtree) if qtree is not None else set()
+        q_subtrees = subtree_ids(qtree) if qtree is not None else set()
+        out = []
+        for r, ls, lr in zip(results, lex_scores.tolist(), lex_ranks.tolist(), strict=True):
+            tree = self.get(r.id).tree()
+            signals: dict[str, dict[str, Any]] = {
+                "lexical": {"score": round(ls, 6), "rank": int(lr)}}
+            if r.id in dense_part:
+                c, rank = dense_part[r.id]
+                signals[dense] = {"score": round(float(angular_from_cosine(np.array(c))), 6),
+                                  "cosine": round(c, 6), "rank": rank}
+            if method == "hybrid":
+                signals["hybrid"] = {"score": round(r.score, 6), "rank": r.rank}
+            terms = [(forms.get(t, t), w) for t, w in lexical.shared_terms(q, r.id)]
+            if isinstance(query, str):
+                words = set(surface_forms(query))
+                actions = sorted(i for i in _leaf_ids(tree)
+                                 if set(surface_forms(i)) & words)
+            else:
+                actions = sorted(q_actions & _leaf_ids(tree))
+            info = hybrid.explanation(signals=signals, shared_terms=terms,
+                                      shared_actions=actions,
+                                      shared_subtrees=sorted(q_subtrees & subtree_ids(tree)))
+            out.append(dataclasses.replace(r, explain=info))
+        return out
+
+    def search_vector(
+        self,
+        vector: np.ndarray,
+        k: int = 10,
+        *,
+        method: str = "word",
+        measure: Measure = "angular",
+        category: str | None = None,
+        exclude: Iterable[int] = (),
+    ) -> list[Result]:
+        """The stored tasks nearest a vector (see :meth:`similar`)."""
+        import numpy as np
+
+        if k < 1:
+            raise TaskKBError("k must be at least 1")
+        if measure not in ("angular", "magnitude"):
+            raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
+        index = self.sync_index(method)
+        if len(index) == 0:
+            if self.count() == 0:
+                raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' "
+                                  "first")
+            raise TaskKBError(f"no stored task has a {method!r} vector yet: run 'taskkb "
+                              f"ingest --method {method} ...' on its files")
+        allow = None
+        if category is not None:
+            allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+            if len(allow) == 0:
+                raise TaskKBError(f"no task has category {category!r}")
+        ranked = rank_hits(index, np.asarray(vector), k, measure, exclude=exclude, allow=allow)
+        tasks = {t.id: t for t in self.store.get_task_summaries([r[0] for r in ranked])}
+        results = []
+        for rank, (task_id, score, angular, magnitude) in enumerate(ranked, start=1):
+            task = tasks.get(task_id)
+            if task is None:
+                continue  # removed by another process since the index was caught up
+            results.append(Result(rank, task.id, task.tree_id, task.category, score, angular,
+                                  magnitude, task.source))
+        return results
+
+
+
+def rank_hits(
+    index: VectorIndex,
+    vector: np.ndarray,
+    k: int,
+    measure: Measure,
+    *,
+    exclude: Iterable[int] = (),
+    allow: np.ndarray | None = None,
+) -> list[tuple[int, float, float, float]]:
+    """``(task id, score, angular, magnitude)`` of the best ``k`` by a measure (see
+    :meth:`KnowledgeBase.similar` for how magnitude re-ranks the angular neighbours)."""
+    import numpy as np
+
+    from taskkb.similarity import angular_from_cosine
+
+    pool = k * RERANK_POOL if measure == "magnitude" else k
+    hits = index.search(vector[None, :], pool, exclude=exclude, allow=allow)[0]
+    qnorm = float(np.linalg.norm(vector))
+    norms = index.norm_of(hits.ids)
+    biggest = np.maximum(norms, qnorm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        magnitude = np.where(biggest > 0, 1 - np.abs(norms - qnorm) / biggest, 1.0)
+    angular = angular_from_cosine(hits.cosine)
+    order = np.arange(len(hits.ids))
+    if measure == "magnitude":
+        order = np.lexsort((-angular, -magnitude))[:k]
+    return [
+        (int(hits.ids[i]),
+         float(magnitude[i] if measure == "magnitude" else angular[i]),
+         float(angular[i]), float(magnitude[i]))
+        for i in order
+    ]
+
+
+def _leaf_ids(tree: Tree) -> set[str]:
+    """The IDs of a tree's actions and conditions."""
+    return {n.id for _, n in tree.walk() if n.kind.is_leaf_kind}
+
+
+def _checked_text(text: str) -> str:
+    """A free-text query, or the user's mistake in one line."""
+    from taskkb.fields import MAX_QUERY_CHARS
+    from taskkb.text import query_words, split_identifier
+
+    text = text.strip()
+    if not text:
+        raise TaskKBError("empty query text")
+    if len(text) > MAX_QUERY_CHARS:
+        raise TaskKBError(f"query text of {len(text):,} characters: at most "
+                          f"{MAX_QUERY_CHARS:,}")
+    if not split_identifier(text):
+        raise TaskKBError("the query text has no words (only punctuation)")
+    if not query_words(text):
+        raise TaskKBError("the query text has only stop words ('the', 'and', ...)")
+    return text
+
+
