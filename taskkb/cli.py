@@ -597,9 +597,8 @@ def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
     run_reproduction(Path(out_dir), quick=quick, seed=seed, docs_path=docs,
                      corpus_dir=Path(corpus_dir) if corpus_dir else None)
     if corpora_dir:
-        from taskkb.experiments.realcorpus import evaluate_real_corpora, write_section
-
         from taskkb.experiments import retrieval
+        from taskkb.experiments.realcorpus import evaluate_real_corpora, write_section
 
         results = evaluate_real_corpora(Path(corpora_dir))
         (Path(out_dir) / "realcorpus.json").write_text(json.dumps(results, indent=1,
