@@ -1,0 +1,399 @@
+"""Hybrid and lexical retrieval through the KnowledgeBase, against brute-force computations
+written independently here (scikit-learn TF-IDF over each stored task's terms, cosines of
+the stored word vectors). Runs on a SQLite file and on PostgreSQL (see conftest.db_url)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sklearn.feature_extraction import DictVectorizer
+from sklearn.feature_extraction.text import TfidfTransformer
+
+from taskkb.errors import TaskKBError
+from taskkb.fields import stored_terms, text_terms
+from taskkb.formats import read_file
+from taskkb.hybrid import ALPHA_TEXT, ALPHA_TREE
+from taskkb.kb import KnowledgeBase
+from taskkb.lexical import LexicalIndex
+from taskkb.tree import Kind, Tree
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = ROOT / "corpus" / "train"
+TEST = ROOT / "corpus" / "test"
+DEV = ROOT.parent / "shared" / "corpora" / "btgenbot-dev"
+
+TEXTS = ["weld the seam of the steel plates", "pour water into the cup and stir",
+         "seal the box and put a label on the package", "slice the salmon"]
+
+
+@pytest.fixture
+def kb(db_url: str, tmp_path: Path):
+    with KnowledgeBase(db_url, index_dir=tmp_path / "index") as base:
+        base.ingest([str(TRAIN)])
+        yield base
+
+
+# -- the brute force -------------------------------------------------------------------------
+
+
+class Brute:
+    """Every stored task's TF-IDF row (scikit-learn) and unit word vector."""
+
+    def __init__(self, kb: KnowledgeBase) -> None:
+        docs = {}
+        with kb.store.snapshot() as r:
+            for page in r.text_rows():
+                for task_id, tree_id, canonical, xml, is_main in page:
+                    docs[task_id] = stored_terms(tree_id, canonical, xml, is_main)
+        self.ids = np.array(sorted(docs), dtype=np.int64)
+        self.vectorizer = DictVectorizer()
+        counts = self.vectorizer.fit_transform([docs[int(i)] for i in self.ids])
+        self.tfidf = TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")
+        self.rows = self.tfidf.fit_transform(counts).toarray()
+        dense_ids, vectors = kb.vectors("word")
+        order = np.argsort(dense_ids)
+        assert dense_ids[order].tolist() == self.ids.tolist()
+        v = vectors[order].astype(np.float64)
+        self.units = v / np.linalg.norm(v, axis=1, keepdims=True)
+        self.kb = kb
+
+    def lexical_text(self, text: str) -> np.ndarray:
+        q = self.tfidf.transform(self.vectorizer.transform([text_terms(text)])).toarray()[0]
+        return self.rows @ q
+
+    def lexical_id(self, task_id: int) -> np.ndarray:
+        return self.rows @ self.rows[self.row(task_id)]
+
+    def dense(self, vector: np.ndarray) -> np.ndarray:
+        v = np.asarray(vector, dtype=np.float64)
+        n = np.linalg.norm(v)
+        return self.units @ (v / n) if n > 0 else np.zeros(len(self.ids))
+
+    def row(self, task_id: int) -> int:
+        return int(np.flatnonzero(self.ids == task_id)[0])
+
+    def hybrid(self, query: str | int) -> np.ndarray:
+        if isinstance(query, str):
+            vector, _ = self.kb.query_vector(query, "word")
+            return (1 - ALPHA_TEXT) * self.lexical_text(query) + ALPHA_TEXT * self.dense(vector)
+        return ((1 - ALPHA_TREE) * self.lexical_id(query)
+                + ALPHA_TREE * self.units @ self.units[self.row(query)])
+
+    def ranking(self, scores: np.ndarray, exclude: int | None = None,
+                allow: set[int] | None = None, positive: bool = False) -> list[tuple[int, float]]:
+        pairs = [(int(i), float(s)) for i, s in zip(self.ids, scores, strict=True)
+                 if int(i) != exclude and (allow is None or int(i) in allow)
+                 and (not positive or s > 1e-12)]
+        return sorted(pairs, key=lambda p: (-p[1], p[0]))
+
+
+def assert_same_ranking(results, expected: list[tuple[int, float]], k: int) -> None:
+    """Scores equal to the brute force's; ids equal wherever the scores are not near-ties."""
+    top = expected[:k]
+    assert len(results) == len(top)
+    assert [r.score for r in results] == pytest.approx([s for _, s in top], abs=1e-5)
+    assert [r.rank for r in results] == list(range(1, len(results) + 1))
+    everyone = dict(expected)
+    for r, (tid, score) in zip(results, top, strict=True):
+        if r.id != tid:  # only a tie may swap two answers
+            assert everyone[r.id] == pytest.approx(score, abs=1e-5), (r.id, tid)
+
+
+def leaf_actions(tree: Tree) -> set[str]:
+    return {n.id for _, n in tree.walk() if n.kind in (Kind.ACTION, Kind.CONDITION)}
+
+
+# -- rankings --------------------------------------------------------------------------------
+
+
+def test_hybrid_text_query_equals_brute_force(kb: KnowledgeBase) -> None:
+    brute = Brute(kb)
+    for text in TEXTS:
+        results = kb.similar(text, k=8, method="hybrid")
+        assert_same_ranking(results, brute.ranking(brute.hybrid(text)), 8)
+        assert all(r.magnitude is not None for r in results)
+
+
+def test_hybrid_id_query_equals_brute_force(kb: KnowledgeBase) -> None:
+    brute = Brute(kb)
+    for task_id in brute.ids[[0, 7, 15, 29]].tolist():
+        results = kb.similar(task_id, k=10, method="hybrid")
+        assert task_id not in [r.id for r in results]
+        assert_same_ranking(results, brute.ranking(brute.hybrid(task_id), exclude=task_id), 10)
+
+
+def test_hybrid_tree_file_query_uses_the_tree_alpha(kb: KnowledgeBase) -> None:
+    brute = Brute(kb)
+    path = TEST / "cooking" / "c11_cut_apple.xml"
+    tree = read_file(path).trees[0]
+    vector, own = kb.query_vector(tree, "word")
+    assert own is None
+    from taskkb.fields import tree_terms
+
+    q = brute.tfidf.transform(brute.vectorizer.transform([tree_terms(tree)])).toarray()[0]
+    scores = (1 - ALPHA_TREE) * (brute.rows @ q) + ALPHA_TREE * brute.dense(vector)
+    assert_same_ranking(kb.similar(tree, k=6, method="hybrid"), brute.ranking(scores), 6)
+
+
+def test_lexical_method_follows_the_index_scores(kb: KnowledgeBase) -> None:
+    index = kb.sync_lexical()
+    brute = Brute(kb)
+    for text in TEXTS:
+        results = kb.similar(text, k=30, method="lexical")
+        s = index.scores(index.query(text_terms(text)))
+        expected = sorted(((int(i), float(v)) for i, v in zip(index.ids, s, strict=True)
+                           if v > 0), key=lambda p: (-p[1], p[0]))
+        assert [(r.id, r.score) for r in results] == [
+            (i, pytest.approx(v, abs=1e-6)) for i, v in expected]
+        # and the index agrees with scikit-learn's TF-IDF
+        assert [r.score for r in results] == pytest.approx(
+            [s for _, s in brute.ranking(brute.lexical_text(text), positive=True)], abs=1e-5)
+        assert all(r.magnitude is None for r in results)
+    task_id = int(index.ids[3])
+    results = kb.similar(task_id, k=5, method="lexical")
+    assert_same_ranking(results, brute.ranking(brute.lexical_id(task_id), exclude=task_id,
+                                               positive=True), 5)
+
+
+def test_category_k_and_magnitude_with_hybrid(kb: KnowledgeBase) -> None:
+    brute = Brute(kb)
+    welding = {t.id for t in kb.store.find_tasks(category="welding")}
+    assert 0 < len(welding) < kb.count()
+    text = "pour water into the cup and stir"
+    results = kb.similar(text, k=4, method="hybrid", category="welding")
+    assert len(results) == 4 and {r.id for r in results} <= welding
+    assert {r.category for r in results} == {"welding"}
+    assert_same_ranking(results, brute.ranking(brute.hybrid(text), allow=welding), 4)
+    for k in (1, 3, 12):
+        assert len(kb.similar(text, k=k, method="hybrid")) == k
+    # magnitude: Eq. (5) of the word vectors, recomputed here, on the fused neighbourhood
+    dense_ids, vectors = kb.vectors("word")
+    norms = dict(zip(dense_ids.tolist(), np.linalg.norm(vectors, axis=1).tolist(),
+                     strict=True))
+    qnorm = float(np.linalg.norm(kb.query_vector(text, "word")[0]))
+    mag = kb.similar(text, k=3, method="hybrid", measure="magnitude", category="cooking")
+    cooking = {t.id for t in kb.store.find_tasks(category="cooking")}
+    assert len(mag) == 3 and {r.id for r in mag} <= cooking
+    scores = [r.score for r in mag]
+    assert scores == sorted(scores, reverse=True)
+    for r in mag:
+        expected = 1 - abs(norms[r.id] - qnorm) / max(norms[r.id], qnorm)
+        assert r.score == pytest.approx(expected, abs=1e-5) == r.magnitude
+    neighbourhood = [r.id for r in kb.similar(text, k=15, method="hybrid", category="cooking")]
+    assert {r.id for r in mag} <= set(neighbourhood)
+    with pytest.raises(TaskKBError):
+        kb.similar(text, k=3, method="lexical", measure="magnitude")
+
+
+def test_no_lexical_match_still_gets_dense_answers(kb: KnowledgeBase) -> None:
+    text = "automobile"  # a GloVe word that no tree of the corpus has
+    q = kb.sync_lexical().query(text_terms(text))
+    assert q.empty and q.unknown >= 1
+    assert kb.query_vector(text, "word")[0].any()
+    hybrid = kb.similar(text, k=5, method="hybrid")
+    word = kb.similar(text, k=5, method="word")
+    assert len(hybrid) == 5
+    assert [r.id for r in hybrid] == [r.id for r in word]
+    with pytest.raises(TaskKBError, match="no term"):
+        kb.similar(text, k=5, method="lexical")
+
+
+# -- explanations ----------------------------------------------------------------------------
+
+
+MIXED = """<root BTCPP_format="4" main_tree_to_execute="Mixed"><BehaviorTree ID="Mixed">
+  <Sequence><ScanJoint/><SeamWeld/><InspectBead/><PourWater/><CutApple/></Sequence>
+</BehaviorTree></root>"""
+
+
+def test_explain_shared_actions_and_signal_ranks_of_a_tree_query(kb: KnowledgeBase) -> None:
+    from taskkb.formats import read_text
+
+    tree = read_text(MIXED, fmt="xml").trees[0]  # stored actions, but no stored task
+    results = kb.similar(tree, k=6, method="hybrid", explain=True)
+    q_actions = leaf_actions(tree)
+    brute = Brute(kb)
+    from taskkb.fields import tree_terms
+
+    lex = brute.rows @ brute.tfidf.transform(
+        brute.vectorizer.transform([tree_terms(tree)])).toarray()[0]
+    dense = brute.dense(kb.query_vector(tree, "word")[0])
+    assert kb.query_vector(tree, "word")[1] is None
+    assert sum(bool(r.explain["shared_actions"]) for r in results) >= 2
+    for r in results:
+        info = r.explain
+        assert set(info["shared_actions"]) == q_actions & leaf_actions(kb.get(r.id).tree())
+        signals = info["signals"]
+        assert set(signals) == {"lexical", "word", "hybrid"}
+        assert signals["hybrid"]["rank"] == r.rank
+        row = brute.row(r.id)
+        assert signals["lexical"]["score"] == pytest.approx(lex[row], abs=1e-5)
+        assert signals["lexical"]["rank"] == 1 + int(np.sum(lex > lex[row] + 1e-9))
+        assert signals["word"]["rank"] == 1 + int(np.sum(dense > dense[row] + 1e-6))
+        terms = {t["term"] for t in info["shared_terms"]}
+        assert all(t["weight"] > 0 for t in info["shared_terms"])
+        assert bool(terms) == (lex[row] > 0)
+
+
+def test_explain_ranks_of_a_text_query(kb: KnowledgeBase) -> None:
+    text = "weld the seam of the steel plates"
+    lexical = kb.similar(text, k=5, method="lexical", explain=True)
+    assert lexical[0].explain["signals"]["lexical"]["rank"] == 1
+    assert [r.explain["signals"]["lexical"]["rank"] for r in lexical] == \
+        sorted(r.explain["signals"]["lexical"]["rank"] for r in lexical)
+    word = kb.similar(text, k=5, method="word", explain=True)
+    assert word[0].explain["signals"]["word"]["rank"] == 1
+    hybrid = kb.similar(text, k=30, method="hybrid", explain=True)
+    by_lex = min(hybrid, key=lambda r: r.explain["signals"]["lexical"]["rank"])
+    assert by_lex.id == lexical[0].id and by_lex.explain["signals"]["lexical"]["rank"] == 1
+    by_word = min(hybrid, key=lambda r: r.explain["signals"]["word"]["rank"])
+    assert by_word.id == word[0].id and by_word.explain["signals"]["word"]["rank"] == 1
+    for r in hybrid[:5]:
+        for a in r.explain["shared_actions"]:  # an action of the answer, with a query word
+            assert a in leaf_actions(kb.get(r.id).tree())
+            assert set(text_terms(a)) & set(text_terms(text))
+
+
+@pytest.mark.xfail(strict=True, reason="product bug: for an --id query the signal ranks "
+                   "count the query task itself (see the report)")
+def test_explain_ranks_of_an_id_query_leave_the_query_out(kb: KnowledgeBase) -> None:
+    task_id = int(kb.sync_lexical().ids[0])
+    lexical = kb.similar(task_id, k=3, method="lexical", explain=True)
+    assert lexical[0].explain["signals"]["lexical"]["rank"] == 1
+    word = kb.similar(task_id, k=3, method="word", explain=True)
+    assert word[0].explain["signals"]["word"]["rank"] == 1
+
+
+# -- the index follows the store -------------------------------------------------------------
+
+
+def test_lexical_index_catches_up_across_two_knowledge_bases(db_url: str, tmp_path: Path
+                                                              ) -> None:
+    lib = tmp_path / "lib"
+    shutil.copytree(TRAIN / "cooking", lib / "cooking")
+    with KnowledgeBase(db_url, index_dir=tmp_path / "index") as writer, \
+            KnowledgeBase(db_url, index_dir=tmp_path / "index") as reader:
+        writer.ingest([str(lib)])
+        with pytest.raises(TaskKBError):
+            reader.similar("weld the seam", k=3, method="lexical")
+        assert reader.check_lexical()["status"] == "ok"
+        # more files, written by the other object
+        shutil.copytree(TRAIN / "welding", lib / "welding")
+        writer.ingest([str(lib)])
+        answers = reader.similar("weld the seam", k=3, method="lexical")
+        assert answers and all("/welding/" in r.source for r in answers)
+        assert_same_ranking(answers, Brute(reader).ranking(
+            Brute(reader).lexical_text("weld the seam"), positive=True), 3)
+        assert reader.check_lexical()["status"] == "ok"
+        # a removal
+        gone = answers[0].id
+        assert writer.remove(gone)
+        after = reader.similar("weld the seam", k=30, method="lexical")
+        assert gone not in [r.id for r in after]
+        assert gone not in reader.sync_lexical()
+        brute = Brute(reader)
+        assert_same_ranking(after, brute.ranking(brute.lexical_text("weld the seam"),
+                                                 positive=True), 30)
+        hybrid = reader.similar("weld the seam", k=reader.count(), method="hybrid")
+        assert gone not in [r.id for r in hybrid] and len(hybrid) == reader.count()
+        # a file changed in place: its new words are found, its old ones are not
+        path = lib / "cooking" / "c01_slice_salmon.xml"
+        path.write_text(path.read_text().replace("SliceSalmon", "SliceZucchini"))
+        writer.ingest([str(lib)])
+        found = reader.similar("zucchini", k=3, method="lexical")
+        assert found and found[0].tree == "c01_slice_salmon"
+        index = reader.sync_lexical()
+        terms = {index.vocab[c] for c in index.row_terms(found[0].id)}
+        assert {"zucchini", "slicezucchini"} <= terms and "slicesalmon" not in terms
+        others = [t.id for t in reader.store.find_tasks() if "SliceSalmon" in t.canonical_json]
+        assert "slicesalmon" in index.columns and others
+        assert {int(index.ids[r]) for r in index.rows[
+            index.indptr[index.columns["slicesalmon"]]:
+            index.indptr[index.columns["slicesalmon"] + 1]]} == set(others)
+        assert reader.check_lexical()["status"] == "ok"
+        assert len(reader.sync_lexical()) == reader.count() == writer.count()
+
+
+def test_check_lexical_and_a_lost_or_corrupt_file(db_url: str, tmp_path: Path) -> None:
+    with KnowledgeBase(db_url, index_dir=tmp_path / "index") as kb:
+        kb.ingest([str(TRAIN)])
+        expected = [(r.id, r.score) for r in kb.similar("seal the box", k=5, method="hybrid")]
+        report = kb.check_lexical()
+        assert report["status"] == "ok" and report["tasks_in_index"] == kb.count()
+        path = Path(report["path"])
+        assert path.is_file()
+    for damage in ("delete", "garbage", "truncate"):
+        if damage == "delete":
+            path.unlink()
+        elif damage == "garbage":
+            path.write_bytes(b"not an index at all" * 10)
+        else:
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+        with KnowledgeBase(db_url, index_dir=tmp_path / "index") as kb:
+            status = kb.check_lexical()["status"]
+            assert status != "ok"
+            assert ("missing" if damage == "delete" else "unreadable") in status
+            got = [(r.id, r.score) for r in kb.similar("seal the box", k=5, method="hybrid")]
+            assert [i for i, _ in got] == [i for i, _ in expected]
+            assert [s for _, s in got] == pytest.approx([s for _, s in expected], abs=1e-6)
+            assert kb.check_lexical()["status"] == "ok"
+            assert len(LexicalIndex.load(path)) == kb.count()
+
+
+def test_rebuild_lexical(kb: KnowledgeBase) -> None:
+    before = kb.sync_lexical()
+    path = Path(kb.check_lexical()["path"])
+    path.write_bytes(b"junk")
+    rebuilt = kb.rebuild_lexical()
+    assert rebuilt.ids.tolist() == before.ids.tolist() and set(rebuilt.vocab) == set(before.vocab)
+    assert kb.check_lexical()["status"] == "ok"
+
+
+# -- btgenbot-dev: the fusion helps ----------------------------------------------------------
+
+
+def _reciprocal_rank(results, file: str) -> float:
+    for r in results:
+        if Path(r.source).name == Path(file).name:
+            return 1.0 / r.rank
+    return 0.0
+
+
+@pytest.mark.shared
+def test_hybrid_beats_each_signal_on_btgenbot_dev(tmp_path: Path) -> None:
+    if not DEV.is_dir():
+        pytest.skip(f"{DEV} is absent")
+    with KnowledgeBase(tmp_path / "dev.sqlite") as kb:
+        kb.ingest([str(DEV / "trees")])
+        n = kb.count()
+        assert n > 0
+        stored = {Path(t.source).name for t in kb.store.find_tasks()}
+        queries = []
+        for line in (DEV / "queries.jsonl").read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                q = json.loads(line)
+                if Path(q["file"]).name in stored:
+                    queries.append((q["query"], q["file"]))
+        assert len(queries) > 50
+        rng = np.random.default_rng(0)
+        queries = [queries[i] for i in sorted(rng.choice(len(queries), len(queries),
+                                                         replace=False))]
+        mrr: dict[str, float] = {}
+        started = time.monotonic()
+        for method in ("hybrid", "lexical", "word"):
+            total = 0.0
+            for text, file in queries:
+                try:
+                    results = kb.similar(text, k=n, method=method)
+                except TaskKBError:  # lexical: no term of the query in any task
+                    continue
+                total += _reciprocal_rank(results, file)
+            mrr[method] = total / len(queries)
+        assert time.monotonic() - started < 120
+    assert mrr["hybrid"] >= mrr["lexical"], mrr
+    assert mrr["hybrid"] >= mrr["word"], mrr

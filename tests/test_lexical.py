@@ -1,0 +1,371 @@
+"""The lexical index (taskkb.lexical) against independent TF-IDF computations, and the text
+fields it is built from (taskkb.fields)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import sparse
+from sklearn.feature_extraction.text import TfidfTransformer
+
+from taskkb.fields import (
+    comments_by_tree,
+    stored_terms,
+    task_comments,
+    text_terms,
+    tree_fields,
+    tree_terms,
+)
+from taskkb.formats import read_text
+from taskkb.lexical import LexicalIndex
+
+TERMS = [f"term{i:02d}" for i in range(40)]
+
+
+def random_docs(seed: int, n: int, ids: list[int] | None = None,
+                terms: list[str] = TERMS) -> list[tuple[int, dict[str, float]]]:
+    """``n`` documents of random integer counts (2 to 8 distinct terms each)."""
+    rng = np.random.default_rng(seed)
+    ids = ids if ids is not None else [int(i) for i in rng.choice(10_000, n, replace=False)]
+    docs = []
+    for i in ids:
+        chosen = rng.choice(len(terms), int(rng.integers(2, 9)), replace=False)
+        docs.append((int(i), {terms[c]: float(rng.integers(1, 6)) for c in chosen}))
+    return docs
+
+
+def matrix(docs: list[tuple[int, dict[str, float]]], terms: list[str]) -> np.ndarray:
+    col = {t: j for j, t in enumerate(terms)}
+    out = np.zeros((len(docs), len(terms)))
+    for row, (_, counts) in enumerate(docs):
+        for t, c in counts.items():
+            out[row, col[t]] = c
+    return out
+
+
+def brute_tfidf(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sublinear tf, smooth idf, l2 rows, written out by hand."""
+    n = counts.shape[0]
+    df = (counts > 0).sum(axis=0)
+    idf = np.log((1 + n) / (1 + df)) + 1
+    tf = np.zeros_like(counts)
+    tf[counts > 0] = 1 + np.log(counts[counts > 0])
+    w = tf * idf
+    norms = np.linalg.norm(w, axis=1, keepdims=True)
+    return np.divide(w, norms, out=np.zeros_like(w), where=norms > 0), idf
+
+
+def weight_table(index: LexicalIndex, which: str = "weights") -> dict[tuple[int, str], float]:
+    """(task id, term) -> stored weight (or count) of an index."""
+    values = getattr(index, which)
+    out = {}
+    for col, term in enumerate(index.vocab):
+        for p in range(int(index.indptr[col]), int(index.indptr[col + 1])):
+            out[(int(index.ids[index.rows[p]]), term)] = float(values[p])
+    return out
+
+
+# -- the query transform and the scores ------------------------------------------------------
+
+
+def test_query_transform_equals_scikit_learn() -> None:
+    docs = random_docs(1, 25)
+    index = LexicalIndex.build(docs)
+    used = sorted({t for _, c in docs for t in c})
+    counts = sparse.csr_matrix(matrix(docs, used))
+    rng = np.random.default_rng(2)
+    fitted = TfidfTransformer(sublinear_tf=True).fit(counts)
+    for _ in range(20):
+        chosen = rng.choice(len(used), int(rng.integers(1, 7)), replace=False)
+        query = {used[c]: float(rng.integers(1, 9)) for c in chosen}
+        expected = fitted.transform(sparse.csr_matrix(matrix([(0, query)], used))).toarray()[0]
+        q = index.query({**query, "neverseen": 3.0})
+        assert q.unknown == 1
+        got = np.zeros(len(used))
+        for col, w in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
+            got[used.index(index.vocab[col])] = w
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-9)  # counts are float32
+        assert list(q.columns) == sorted(q.columns)
+    np.testing.assert_allclose([index.idf[index.columns[t]] for t in used], fitted.idf_,
+                               rtol=1e-6)
+
+
+def test_query_of_only_unknown_terms_is_empty() -> None:
+    index = LexicalIndex.build(random_docs(3, 5))
+    q = index.query({"nothing": 1.0, "nowhere": 2.0})
+    assert q.empty and q.unknown == 2
+    assert not index.scores(q).any()
+    ids, scores = index.search(q, 5)
+    assert len(ids) == 0 and len(scores) == 0
+
+
+def test_scores_equal_brute_force_cosine() -> None:
+    docs = random_docs(4, 30)
+    index = LexicalIndex.build(docs)
+    rows, _ = brute_tfidf(matrix(docs, TERMS))
+    order = np.argsort([i for i, _ in docs])
+    assert index.ids.tolist() == sorted(i for i, _ in docs)
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        chosen = rng.choice(len(TERMS), 4, replace=False)
+        query = {TERMS[c]: float(rng.integers(1, 4)) for c in chosen}
+        qrow = matrix([(0, query)], TERMS)[0]
+        # the query weighed with the documents' idf, by hand
+        n = len(docs)
+        df = (matrix(docs, TERMS) > 0).sum(axis=0)
+        idf = np.log((1 + n) / (1 + df)) + 1
+        qw = np.where(qrow > 0, 1 + np.log(np.where(qrow > 0, qrow, 1)), 0) * idf * (df > 0)
+        qw = qw / np.linalg.norm(qw) if qw.any() else qw
+        expected = rows[order] @ qw
+        np.testing.assert_allclose(index.scores(index.query(query)), expected, atol=1e-6)
+
+
+def test_a_stored_row_is_its_own_best_match() -> None:
+    docs = random_docs(6, 20)
+    index = LexicalIndex.build(docs)
+    for task_id, _ in docs[:5]:
+        q = index.row_vector(task_id)
+        assert np.linalg.norm(q.weights) == pytest.approx(1.0, abs=1e-5)
+        s = index.scores(q)
+        assert s[int(np.searchsorted(index.ids, task_id))] == pytest.approx(s.max())
+        assert s.max() == pytest.approx(1.0, abs=1e-5)
+
+
+# -- updated() is build() of the final set ---------------------------------------------------
+
+
+def test_updated_equals_build_of_the_final_docs() -> None:
+    first = random_docs(7, 20, ids=list(range(1, 21)))
+    extra_terms = [*TERMS, "fresh1", "fresh2", "fresh3"]
+    added = random_docs(8, 6, ids=[30, 31, 5, 32, 9, 33], terms=extra_terms)  # 5, 9 replaced
+    removed = [2, 3, 17, 5]  # 5 both removed and re-added: the new one counts
+    index = LexicalIndex.build(first, revision=1)
+    new = index.updated(added, remove=removed, revision=2)
+    final = {i: c for i, c in first if i not in removed}
+    final.update(dict(added))
+    built = LexicalIndex.build(sorted(final.items()), revision=2)
+    assert new.ids.tolist() == built.ids.tolist() == sorted(final)
+    assert set(new.vocab) == set(built.vocab) == {t for c in final.values() for t in c}
+    assert new.revision == 2 and index.revision == 1
+    expected, got = weight_table(built), weight_table(new)
+    assert got.keys() == expected.keys()
+    for key, w in expected.items():
+        assert got[key] == pytest.approx(w, abs=1e-6), key
+    assert weight_table(new, "counts") == weight_table(built, "counts")
+    for term in built.vocab:
+        assert new.idf[new.columns[term]] == pytest.approx(built.idf[built.columns[term]])
+    # the old index is unchanged
+    assert index.ids.tolist() == list(range(1, 21))
+
+
+def test_terms_no_task_has_any_more_leave_the_vocabulary() -> None:
+    index = LexicalIndex.build([(1, {"alpha": 1.0, "beta": 2.0}), (2, {"beta": 1.0})])
+    new = index.updated([], remove=[1])
+    assert new.vocab == ["beta"] and new.ids.tolist() == [2]
+    assert new.query({"alpha": 1.0}).empty
+
+
+def test_updated_to_nothing_and_back() -> None:
+    docs = random_docs(9, 4)
+    index = LexicalIndex.build(docs)
+    empty = index.updated([], remove=[i for i, _ in docs])
+    assert len(empty) == 0 and empty.vocab == []
+    again = empty.updated(docs)
+    assert weight_table(again) == pytest.approx(weight_table(index))
+
+
+# -- files -----------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip(tmp_path: Path) -> None:
+    docs = random_docs(10, 15, terms=[*TERMS, "élan", "über"])
+    index = LexicalIndex.build(docs, revision=42)
+    path = tmp_path / "sub" / "lexical.idx"
+    index.save(path)
+    back = LexicalIndex.load(path)
+    assert back.revision == 42 and back.vocab == index.vocab
+    for name in ("ids", "indptr", "rows", "counts", "weights", "idf"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(index, name))
+    q = {"term01": 2.0, "élan": 1.0}
+    np.testing.assert_array_equal(back.scores(back.query(q)), index.scores(index.query(q)))
+    assert back.manifest() == index.manifest()
+    assert [p.name for p in path.parent.iterdir()] == ["lexical.idx"]  # no temp file left
+
+
+def test_empty_index_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "empty.idx"
+    LexicalIndex.empty(revision=3).save(path)
+    back = LexicalIndex.load(path)
+    assert len(back) == 0 and back.vocab == [] and back.revision == 3
+
+
+def test_truncated_or_garbage_files_raise_value_error(tmp_path: Path) -> None:
+    path = tmp_path / "lexical.idx"
+    LexicalIndex.build(random_docs(11, 8), revision=1).save(path)
+    raw = path.read_bytes()
+    bad = tmp_path / "bad.idx"
+    cuts = sorted({*range(0, 80), *range(80, len(raw), max(1, len(raw) // 300)), len(raw) - 1})
+    for cut in cuts:
+        bad.write_bytes(raw[:cut])
+        with pytest.raises(ValueError):
+            LexicalIndex.load(bad)
+    rng = np.random.default_rng(12)
+    for blob in (b"", b"garbage" * 50, rng.bytes(4096), raw[:17] + rng.bytes(4096),
+                 raw[:17] + b"\xff" * 8 + raw[25:], raw.replace(b'"count": ', b'"count": 1')):
+        bad.write_bytes(blob)
+        with pytest.raises(ValueError):
+            LexicalIndex.load(bad)
+    with pytest.raises(ValueError):
+        LexicalIndex.load(tmp_path / "missing.idx")
+
+
+# -- search ----------------------------------------------------------------------------------
+
+
+def test_search_respects_k_exclude_allow_and_orders_by_score() -> None:
+    docs = random_docs(13, 40, terms=TERMS[:8])  # few terms: many matches and ties
+    index = LexicalIndex.build(docs)
+    query = index.query({"term00": 1.0, "term03": 2.0})
+    s = dict(zip(index.ids.tolist(), index.scores(query).tolist(), strict=True))
+    ids_all = sorted(s)
+    rng = np.random.default_rng(14)
+    exclude = [int(i) for i in rng.choice(ids_all, 5, replace=False)]
+    allow = np.array(sorted(int(i) for i in rng.choice(ids_all, 25, replace=False)))
+    for k in (1, 3, 10, 100):
+        for ex, al in (((), None), (exclude, None), ((), allow), (exclude, allow)):
+            ids, scores = index.search(query, k, exclude=ex, allow=al)
+            eligible = [i for i in ids_all if s[i] > 0 and i not in ex
+                        and (al is None or i in al.tolist())]
+            expected = sorted(eligible, key=lambda i: (-s[i], i))[:k]
+            assert ids.tolist() == expected
+            assert scores.tolist() == pytest.approx([s[i] for i in expected])
+            assert list(scores) == sorted(scores, reverse=True)
+            assert len(ids) <= k
+
+
+def test_rank_of_matches_the_full_ordering() -> None:
+    docs = random_docs(15, 30)
+    index = LexicalIndex.build(docs)
+    q = index.query({"term05": 1.0, "term06": 1.0, "term07": 3.0})
+    s = index.scores(q)
+    some = [int(i) for i in index.ids[:10]] + [999_999]
+    scores, ranks = index.rank_of(q, some)
+    for tid, sc, rk in zip(some, scores.tolist(), ranks.tolist(), strict=True):
+        if tid == 999_999:
+            assert (sc, rk) == (0, 0)
+            continue
+        own = s[int(np.searchsorted(index.ids, tid))]
+        assert sc == pytest.approx(own) and rk == 1 + int(np.sum(s > own))
+    top, _ = index.search(q, 1)
+    assert index.rank_of(q, [int(top[0])])[1].tolist() == [1]
+
+
+def test_shared_terms_are_the_parts_of_the_cosine() -> None:
+    docs = random_docs(16, 12)
+    index = LexicalIndex.build(docs)
+    q = index.query({t: 1.0 for t in TERMS[:10]})
+    for task_id, counts in docs[:6]:
+        shared = index.shared_terms(q, task_id, top=100)
+        assert {t for t, _ in shared} == set(counts) & set(TERMS[:10])
+        total = sum(w for _, w in shared)
+        assert total == pytest.approx(index.scores(q)[int(np.searchsorted(index.ids, task_id))],
+                                      abs=1e-6)
+        assert [w for _, w in shared] == sorted((w for _, w in shared), reverse=True)
+
+
+# -- fields ----------------------------------------------------------------------------------
+
+TWO_TREES = """<root BTCPP_format="4" main_tree_to_execute="Alpha">
+  <!-- file header about welding -->
+  <BehaviorTree ID="Alpha">
+    <!-- inside alpha: grasping -->
+    <Sequence><GraspCup/><SubTree ID="Beta"/></Sequence>
+  </BehaviorTree>
+  <BehaviorTree ID="Beta">
+    <Sequence><!-- inside beta: pouring --><PourWater/></Sequence>
+  </BehaviorTree>
+  <!-- trailing note -->
+</root>"""
+
+
+def test_comments_by_tree_attribution() -> None:
+    found = comments_by_tree(TWO_TREES)
+    assert [c.strip() for c in found["Alpha"]] == ["inside alpha: grasping"]
+    assert [c.strip() for c in found["Beta"]] == ["inside beta: pouring"]
+    assert [c.strip() for c in found[None]] == ["file header about welding", "trailing note"]
+
+
+def test_task_comments_give_the_file_comments_only_to_the_main_tree() -> None:
+    main = [c.strip() for c in task_comments(TWO_TREES, "Alpha", True)]
+    other = [c.strip() for c in task_comments(TWO_TREES, "Beta", False)]
+    assert set(main) == {"inside alpha: grasping", "file header about welding", "trailing note"}
+    assert other == ["inside beta: pouring"]
+    assert task_comments(None, "Alpha", True) == [] and task_comments("<root/>", "A", True) == []
+
+
+def test_the_only_tree_gets_the_file_comments_even_when_not_main() -> None:
+    xml = '<root><!-- about the task --><BehaviorTree ID="Only"><Spin/></BehaviorTree></root>'
+    assert [c.strip() for c in task_comments(xml, "Only", False)] == ["about the task"]
+
+
+@pytest.mark.xfail(strict=True, reason="product bug: comments_by_tree matches <BehaviorTree> "
+                   "elements inside XML comments (commented-out trees), see the report")
+def test_a_commented_out_tree_does_not_move_comments() -> None:
+    xml = """<root main_tree_to_execute="Main">
+      <BehaviorTree ID="Main"><Sequence><A/></Sequence></BehaviorTree>
+      <BehaviorTree ID="Helper"><Sequence>
+        <!-- <BehaviorTree ID="Old"><B/></BehaviorTree> -->
+        <!-- helper note --><C/></Sequence></BehaviorTree>
+    </root>"""
+    assert "helper note" in " ".join(task_comments(xml, "Helper", False))
+    assert "helper note" not in " ".join(task_comments(xml, "Main", True))
+
+
+def test_comments_reach_the_stored_terms_of_the_right_tree() -> None:
+    doc = read_text(TWO_TREES, fmt="xml")
+    by_id = {t.id: t for t in doc.trees}
+    alpha = tree_terms(by_id["Alpha"], task_comments(TWO_TREES, "Alpha", True))
+    beta = tree_terms(by_id["Beta"], task_comments(TWO_TREES, "Beta", False))
+    assert alpha["weld"] >= 1 and alpha["grasp"] >= 1  # header and own comment
+    assert "weld" not in beta and "note" not in beta and beta["pour"] >= 1
+    # a stored row (canonical JSON + the file's XML) gives the same terms
+    assert stored_terms("Alpha", by_id["Alpha"].canonical_json(), TWO_TREES, True) == alpha
+    assert stored_terms("Beta", by_id["Beta"].canonical_json(), TWO_TREES, False) == beta
+
+
+def test_description_goes_to_the_description_field() -> None:
+    xml = ('<root BTCPP_format="4"><BehaviorTree ID="T"><Sequence>'
+           '<GraspMug _description="carefully lift the porcelain" speed="slow"/>'
+           '</Sequence></BehaviorTree></root>')
+    tree = read_text(xml, fmt="xml").trees[0]
+    f = tree_fields(tree)
+    assert {"carefully", "lift", "porcelain"} <= set(f["description"])
+    assert "porcelain" not in f["port"] and "description" not in f["key"]
+    assert "slow" in f["port"] and "speed" in f["key"]
+    assert text_terms("porcelain").keys() <= tree_terms(tree).keys()
+
+
+def test_stop_words_are_dropped() -> None:
+    terms = text_terms("Pick up the cup and pour it into the bowl")
+    assert "the" not in terms and "and" not in terms and "it" not in terms
+    assert {"pick", "cup", "pour", "bowl"} <= set(terms)
+    assert not text_terms("the and of it")
+    tree = read_text('<root BTCPP_format="4"><BehaviorTree ID="T"><Sequence>'
+                     '<GoToTheDoor/></Sequence></BehaviorTree></root>', fmt="xml").trees[0]
+    terms = tree_terms(tree)
+    assert "the" not in terms and "door" in terms
+    assert "gotothedoor" in terms  # the whole ID, unstemmed, stays
+
+
+def test_stemming_makes_word_forms_meet() -> None:
+    assert text_terms("replanning").keys() == text_terms("replans").keys()
+    assert text_terms("replanning").keys() == text_terms("Replan").keys()
+    tree = read_text('<root BTCPP_format="4"><BehaviorTree ID="T"><Sequence>'
+                     '<ReplanPath/></Sequence></BehaviorTree></root>', fmt="xml").trees[0]
+    index = LexicalIndex.build([(1, tree_terms(tree)), (2, text_terms("follow the road"))])
+    q = index.query(text_terms("replanning paths"))
+    assert not q.empty and q.unknown == 0
+    ids, _ = index.search(q, 5)
+    assert ids.tolist() == [1]
