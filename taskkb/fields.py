@@ -85,24 +85,44 @@ def words_of(text: str) -> list[str]:
 
 def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
     """The XML comments of a file: by the ID of the ``<BehaviorTree>`` that holds them, and
-    under ``None`` those outside every tree (the file's own)."""
-    out: dict[str | None, list[str]] = {}
-    outside: list[str] = []
-    last = 0
-    for m in _TREE_ELEMENT.finditer(xml):
-        outside.extend(_COMMENT.findall(xml, last, m.start()))
-        last = m.end()
+    under ``None`` those outside every tree (the file's own). A tree inside a comment (a
+    commented-out tree) is a comment, not a tree."""
+    comments = list(_COMMENT.finditer(xml))
+    if not comments:
+        return {}
+    masked = _masked(xml, comments)
+    spans = []
+    for m in _TREE_ELEMENT.finditer(masked):
         if m.group(2) is None:
             continue
         ident = _ID_ATTR.search(m.group(1) or "")
         key = (ident.group(1) if ident.group(1) is not None else ident.group(2)) if ident else ""
-        found = _COMMENT.findall(m.group(2))
-        if found:
-            out.setdefault(key, []).extend(found)
-    outside.extend(_COMMENT.findall(xml, last))
-    if outside:
-        out[None] = outside
+        spans.append((m.start(), m.end(), key))
+    out: dict[str | None, list[str]] = {}
+    at = 0
+    for c in comments:
+        while at < len(spans) and spans[at][1] <= c.start():
+            at += 1
+        inside = at < len(spans) and spans[at][0] <= c.start()
+        out.setdefault(spans[at][2] if inside else None, []).append(c.group(1))
     return out
+
+
+def _masked(xml: str, comments: list[re.Match[str]]) -> str:
+    """The text with every comment blanked (same length, so offsets still hold)."""
+    parts, last = [], 0
+    for c in comments:
+        parts.append(xml[last:c.start()])
+        parts.append(" " * (c.end() - c.start()))
+        last = c.end()
+    parts.append(xml[last:])
+    return "".join(parts)
+
+
+def tree_count(xml: str) -> int:
+    """How many ``<BehaviorTree>`` elements a file has, commented-out ones not counted."""
+    comments = list(_COMMENT.finditer(xml))
+    return len(_TREE_ELEMENT.findall(_masked(xml, comments) if comments else xml))
 
 
 def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = ()
@@ -200,7 +220,7 @@ def tree_surface_forms(tree: Tree | Node) -> dict[str, str]:
 
 @lru_cache(maxsize=4)  # the tasks of one file come one after another
 def _file_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
-    return comments_by_tree(xml), len(_TREE_ELEMENT.findall(xml))
+    return comments_by_tree(xml), tree_count(xml)
 
 
 def task_comments(xml: str | None, tree_id: str, is_main: bool) -> list[str]:

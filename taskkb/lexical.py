@@ -214,10 +214,14 @@ class LexicalIndex:
         rows = rows[np.lexsort((self.ids[rows], -s[rows]))]
         return self.ids[rows], s[rows]
 
-    def rank_of(self, q: QueryVector, task_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """The cosine of some tasks with the query and their ranks among all tasks
-        (1 = best; a task not in the index gets score 0 and rank 0)."""
+    def rank_of(self, q: QueryVector, task_ids: Sequence[int], *, exclude: Iterable[int] = ()
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The cosine of some tasks with the query and their ranks among all tasks but
+        ``exclude`` (1 = best; a task not in the index gets score 0 and rank 0)."""
         s = self.scores(q)
+        banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
+        if len(banned):
+            s = np.where(np.isin(self.ids, banned), -np.inf, s)
         out_s = np.zeros(len(task_ids))
         out_r = np.zeros(len(task_ids), dtype=np.int64)
         for j, tid in enumerate(task_ids):

@@ -259,8 +259,6 @@ def test_explain_ranks_of_a_text_query(kb: KnowledgeBase) -> None:
             assert set(text_terms(a)) & set(text_terms(text))
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: for an --id query the signal ranks "
-                   "count the query task itself (see the report)")
 def test_explain_ranks_of_an_id_query_leave_the_query_out(kb: KnowledgeBase) -> None:
     task_id = int(kb.sync_lexical().ids[0])
     lexical = kb.similar(task_id, k=3, method="lexical", explain=True)

@@ -310,8 +310,6 @@ def test_the_only_tree_gets_the_file_comments_even_when_not_main() -> None:
     assert [c.strip() for c in task_comments(xml, "Only", False)] == ["about the task"]
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: comments_by_tree matches <BehaviorTree> "
-                   "elements inside XML comments (commented-out trees), see the report")
 def test_a_commented_out_tree_does_not_move_comments() -> None:
     xml = """<root main_tree_to_execute="Main">
       <BehaviorTree ID="Main"><Sequence><A/></Sequence></BehaviorTree>

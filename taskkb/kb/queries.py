@@ -123,7 +123,8 @@ class QueriesMixin:
         results = self.search_vector(vector, k, method=method, measure=measure,
                                      category=category, exclude=() if own is None else (own,))
         if explain:
-            results = self._explained(results, query, method, dense=method, vector=vector)
+            results = self._explained(results, query, method, dense=method, vector=vector,
+                                      exclude=() if own is None else (own,))
         return results
 
     def _lexical_query(self, query: Tree | int | str) -> tuple[QueryVector, Tree | None]:
@@ -179,7 +180,7 @@ class QueriesMixin:
                                 exclude=exclude, allow=allow,
                                 pool=max(hybrid.POOL, pool))
         return self._fused_results(fused, k, method, measure, index, vector, query, explain,
-                                   dense)
+                                   dense, exclude)
 
     def _category_ids(self, category: str | None) -> np.ndarray | None:
         import numpy as np
@@ -193,7 +194,8 @@ class QueriesMixin:
 
     def _fused_results(self, fused: list, k: int, method: str, measure: Measure,
                        index: VectorIndex | None, vector: np.ndarray | None,
-                       query: Tree | int | str, explain: bool, dense: str) -> list[Result]:
+                       query: Tree | int | str, explain: bool, dense: str,
+                       exclude: tuple[int, ...] = ()) -> list[Result]:
         import numpy as np
 
         from taskkb.similarity import angular_from_cosine
@@ -222,12 +224,15 @@ class QueriesMixin:
                                   float(score), float(angular_from_cosine(np.array(cos))),
                                   magnitude[f.task_id], task.source))
         if explain:
-            results = self._explained(results, query, method, dense=dense, vector=vector)
+            results = self._explained(results, query, method, dense=dense, vector=vector,
+                                      exclude=exclude)
         return results
 
     def _explained(self, results: list[Result], query: Tree | int | str, method: str, *,
-                   dense: str, vector: np.ndarray | None) -> list[Result]:
-        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`)."""
+                   dense: str, vector: np.ndarray | None, exclude: tuple[int, ...] = ()
+                   ) -> list[Result]:
+        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`);
+        ranks are among the stored tasks other than the query's own (``exclude``)."""
         import dataclasses
 
         import numpy as np
@@ -241,13 +246,14 @@ class QueriesMixin:
         q, qtree = self._lexical_query(query)
         lexical = self.sync_lexical()
         ids = [r.id for r in results]
-        lex_scores, lex_ranks = lexical.rank_of(q, ids)
+        lex_scores, lex_ranks = lexical.rank_of(q, ids, exclude=exclude)
         dense_part: dict[int, tuple[float, int]] = {}
         if vector is None and method != "lexical":
             vector, _ = self.query_vector(query, dense)
         if vector is not None and np.asarray(vector).any():
             index = self.sync_index(dense)
-            everything = index.search(np.asarray(vector)[None, :], len(index))[0]
+            everything = index.search(np.asarray(vector)[None, :], len(index),
+                                      exclude=exclude)[0]
             position = {int(i): n + 1 for n, i in enumerate(everything.ids.tolist())}
             for i, c in zip(everything.ids.tolist(), everything.cosine.tolist(), strict=True):
                 if i in ids:
