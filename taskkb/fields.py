@@ -1,28 +1,29 @@
 """A task's text fields: every word a behavior tree carries, for the lexical index.
 
 The paper's methods see only the words of action IDs. Real trees carry their meaning in
-more places, and :func:`tree_terms` reads all of them (weights are how many times a field's
-terms count; chosen on the dev corpora, see docs/methods.md):
+more places, and :func:`tree_fields` reads all of them. A *profile* weighs them (how many
+times a field's terms count; :data:`PROFILES`): ``text`` for free-text queries, ``tree`` for
+tree queries (a file or a stored task), each a lexical index of its own. Chosen on the dev
+corpora (docs/methods.md):
 
-========================  ======  ======================================================
-field                     weight  what
-========================  ======  ======================================================
-``leaf``                  2       words of action, condition and SubTree IDs (split as
-                                  :mod:`taskkb.text` splits IDs)
-``whole``                 1       each of those IDs whole (``computepathtopose``), so an
-                                  exact node matches more than its words do
-``control``               1       words of control-node and decorator tags/IDs
-                                  (``PipelineSequence`` -> pipeline sequence)
-``tree``                  1       words of the tree's ID (MoveIt Pro: "Close Gripper")
-``name``                  1       words of ``name`` attributes
-``port``                  1       words of port values (planner IDs, topics, prompts such
-                                  as "a red block"; numbers stay: "1 Hz")
-``key``                   1       words of port names (``planner_id``, ``server_name``)
-``description``           1       ``_description`` and other free-text attributes
-``comment``               1       XML comments inside the tree's ``<BehaviorTree>``, and
-                                  for a file's main (or only) tree the comments outside
-                                  every ``<BehaviorTree>``
-========================  ======  ======================================================
+===============  ====  ====  ==============================================================
+field            text  tree  what
+===============  ====  ====  ==============================================================
+``leaf``         3     3     words of action, condition and SubTree IDs (split as
+                             :mod:`taskkb.text` splits IDs)
+``whole``        4     1     each of those IDs whole (``computepathtopose``)
+``control``      1     2     words of control-node and decorator IDs (``PipelineSequence``)
+``tree``         1     3     words of the tree's ID (MoveIt Pro: "Close Gripper")
+``name``         1     2     words of ``name`` attributes
+``port``         1     1     words of port values (planner IDs, topics, prompts such as "a
+                             red block"; numbers stay: "1 Hz")
+``key``          1     2     words of port names (``planner_id``, ``server_name``)
+``description``  1     1     ``_description`` and other free-text attributes
+``comment``      1     2     XML comments inside the tree's ``<BehaviorTree>``, and for a
+                             file's main (or only) tree those outside every tree
+``edge``         0     3     each parent > child pair of IDs (``fallback>isbatterylow``):
+                             how the tree is organised
+===============  ====  ====  ==============================================================
 
 Every word is lowercased, English stop words are dropped (:data:`taskkb.text.STOP_WORDS`),
 and the rest is stemmed with the Snowball English stemmer (PyStemmer), so that "replans",
@@ -41,14 +42,23 @@ from typing import Any
 from taskkb.text import STOP_WORDS, split_identifier
 from taskkb.tree import Kind, Node, Tree
 
-FIELDS_VERSION = 1
+FIELDS_VERSION = 2
 """Bumped whenever what a field holds or weighs changes: an index of another version is
 rebuilt."""
 
-FIELD_WEIGHTS: Mapping[str, int] = {
-    "leaf": 2, "whole": 1, "control": 1, "tree": 1, "name": 1, "port": 1, "key": 1,
-    "description": 1, "comment": 1,
+PROFILES: Mapping[str, Mapping[str, int]] = {
+    # Descriptions name what a tree does: its IDs count most.
+    "text": {"leaf": 3, "whole": 4, "control": 1, "tree": 1, "name": 1, "port": 1, "key": 1,
+             "description": 1, "comment": 1, "edge": 0},
+    # Trees like a tree share its structure (parent > child pairs) and its conventions
+    # (tree IDs, names, port names) as well as its actions.
+    "tree": {"leaf": 3, "whole": 1, "control": 2, "tree": 3, "name": 2, "port": 1, "key": 2,
+             "description": 1, "comment": 2, "edge": 3},
 }
+"""How much each field counts, for text queries and for tree queries (each is its own
+lexical index; chosen on the dev corpora, docs/methods.md)."""
+FIELD_NAMES = tuple(PROFILES["tree"])
+UNSTEMMED = frozenset({"whole", "edge"})
 DESCRIPTION_KEYS = frozenset({"_description", "description", "_doc", "doc", "_comment",
                               "comment", "_note", "note"})
 MAX_QUERY_CHARS = 10_000
@@ -130,10 +140,12 @@ def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = 
     """The words of each field of a tree (before analysis; see the module doc)."""
     root = tree.root if isinstance(tree, Tree) else tree
     tid = tree.id if isinstance(tree, Tree) else tree_id
-    f: dict[str, list[str]] = {name: [] for name in FIELD_WEIGHTS}
+    f: dict[str, list[str]] = {name: [] for name in FIELD_NAMES}
     f["tree"] += words_of(tid)
     for _, node in root.walk():
         _node_fields(node.kind, node.id, node.name, node.ports, f)
+        for child in node.children:
+            f["edge"].append(f"{node.id.lower()}>{child.id.lower()}")
     for text in comments:
         f["comment"] += words_of(text)
     return f
@@ -160,7 +172,7 @@ def json_fields(canonical_json: str, tree_id: str, comments: Iterable[str] = ()
                 ) -> dict[str, list[str]]:
     """:func:`tree_fields` straight from a stored tree's canonical JSON (no Node objects)."""
     data = json.loads(canonical_json)
-    f: dict[str, list[str]] = {name: [] for name in FIELD_WEIGHTS}
+    f: dict[str, list[str]] = {name: [] for name in FIELD_NAMES}
     f["tree"] += words_of(tree_id)
     stack = [data["root"]]
     while stack:
@@ -168,29 +180,34 @@ def json_fields(canonical_json: str, tree_id: str, comments: Iterable[str] = ()
         ports = node.get("ports") or {}
         items = ports.items() if isinstance(ports, dict) else ports
         _node_fields(Kind(node["kind"]), node["id"], node.get("name"), items, f)
-        stack.extend(reversed(node.get("children") or ()))
+        children = node.get("children") or ()
+        parent = node["id"].lower()
+        f["edge"] += [f"{parent}>{c['id'].lower()}" for c in children]
+        stack.extend(reversed(children))
     for text in comments:
         f["comment"] += words_of(text)
     return f
 
 
-def field_terms(fields: Mapping[str, list[str]],
-                weights: Mapping[str, int] = FIELD_WEIGHTS) -> Counter[str]:
-    """Weighted term counts of a tree's fields (whole IDs are not stemmed)."""
+def field_terms(fields: Mapping[str, list[str]], profile: str = "tree") -> Counter[str]:
+    """Weighted term counts of a tree's fields under a profile (whole IDs and edges are not
+    stemmed)."""
+    weights = PROFILES[profile]
     counts: Counter[str] = Counter()
     for name, words in fields.items():
         weight = weights.get(name, 0)
         if not weight or not words:
             continue
-        terms = [w for w in words if w] if name == "whole" else analyze(words)
+        terms = [w for w in words if w] if name in UNSTEMMED else analyze(words)
         for term in terms:
             counts[term] += weight
     return counts
 
 
-def tree_terms(tree: Tree, comments: Iterable[str] = ()) -> Counter[str]:
+def tree_terms(tree: Tree, comments: Iterable[str] = (), profile: str = "tree"
+               ) -> Counter[str]:
     """A tree's weighted index terms."""
-    return field_terms(tree_fields(tree, comments=comments))
+    return field_terms(tree_fields(tree, comments=comments), profile)
 
 
 def text_terms(text: str) -> Counter[str]:
@@ -235,8 +252,13 @@ def task_comments(xml: str | None, tree_id: str, is_main: bool) -> list[str]:
     return own
 
 
-def stored_terms(tree_id: str, canonical_json: str, source_xml: str | None, is_main: bool
-                 ) -> Counter[str]:
+def stored_fields(tree_id: str, canonical_json: str, source_xml: str | None, is_main: bool
+                  ) -> dict[str, list[str]]:
+    """A stored task's fields, from its row."""
+    return json_fields(canonical_json, tree_id, task_comments(source_xml, tree_id, is_main))
+
+
+def stored_terms(tree_id: str, canonical_json: str, source_xml: str | None, is_main: bool,
+                 profile: str = "tree") -> Counter[str]:
     """A stored task's weighted index terms, from its row."""
-    comments = task_comments(source_xml, tree_id, is_main)
-    return field_terms(json_fields(canonical_json, tree_id, comments))
+    return field_terms(stored_fields(tree_id, canonical_json, source_xml, is_main), profile)

@@ -25,9 +25,9 @@ if TYPE_CHECKING:
     from taskkb.index import VectorIndex
     from taskkb.lexical import LexicalIndex, QueryVector
 
-ALPHA_TREE = 0.1
+ALPHA_TREE = 0.03
 """The dense signal's weight for tree queries (FILE, ``--id``)."""
-ALPHA_TEXT = 0.03
+ALPHA_TEXT = 0.001
 """The dense signal's weight for text queries (``--text``)."""
 POOL = 100
 """Candidates taken from each signal (at least; ``RERANK_POOL * k`` when larger)."""

@@ -49,10 +49,13 @@ class Items:
 
 @dataclass
 class Space:
-    """A method's vectors: items ``(n, d)`` and a function from query texts to ``(m, d)``."""
+    """A method's vectors: items ``(n, d)`` and a function from query texts to ``(m, d)``;
+    ``items_text`` are the items as text queries see them, when that differs (the lexical
+    index's text profile)."""
 
     items: np.ndarray
     text: Callable[[Sequence[str]], np.ndarray] | None
+    items_text: np.ndarray | None = None
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -143,26 +146,32 @@ def all_text_words(tree: Tree) -> list[str]:
     return out
 
 
-def lexical_space(items: Items) -> Space:
-    """The lexical index over the items (ids 0..n-1), as dense TF-IDF rows."""
-    from taskkb.fields import field_terms, text_terms, tree_fields
-    from taskkb.lexical import LexicalIndex
-
-    docs = [(i, field_terms(tree_fields(t, comments=c)))
-            for i, (t, c) in enumerate(zip(items.trees, items.comments, strict=True))]
-    index = LexicalIndex.build(docs)
+def _lexical_rows(index: Any) -> np.ndarray:
     dense = np.zeros((len(index), len(index.vocab)))
     col = np.repeat(np.arange(len(index.vocab)), np.diff(index.indptr))
     dense[index.rows, col] = index.weights
+    return dense
 
-    def text(queries: Sequence[str]) -> np.ndarray:
-        out = np.zeros((len(queries), len(index.vocab)))
-        for j, query in enumerate(queries):
-            q = index.query(text_terms(query))
+
+def lexical_space(items: Items) -> Space:
+    """The lexical indexes over the items (ids 0..n-1), as dense TF-IDF rows: the tree
+    profile's for tree queries, the text profile's for text queries."""
+    from taskkb.fields import field_terms, text_terms, tree_fields
+    from taskkb.lexical import LexicalIndex
+
+    fields = [tree_fields(t, comments=c)
+              for t, c in zip(items.trees, items.comments, strict=True)]
+    tree = LexicalIndex.build((i, field_terms(f, "tree")) for i, f in enumerate(fields))
+    text = LexicalIndex.build((i, field_terms(f, "text")) for i, f in enumerate(fields))
+
+    def queries(texts: Sequence[str]) -> np.ndarray:
+        out = np.zeros((len(texts), len(text.vocab)))
+        for j, query in enumerate(texts):
+            q = text.query(text_terms(query))
             out[j, q.columns] = q.weights
         return out
 
-    return Space(dense, text)
+    return Space(_lexical_rows(tree), queries, _lexical_rows(text))
 
 
 def dense_space(name: str, items: Items, made: dict[str, Any]) -> Space:
@@ -181,12 +190,12 @@ def hybrid_space(lexical: Space, dense: Space, alpha_tree: float, alpha_text: fl
     def join(lex: np.ndarray, den: np.ndarray, alpha: float) -> np.ndarray:
         return np.hstack([np.sqrt(1 - alpha) * _unit(lex), np.sqrt(alpha) * _unit(den)])
 
-    items = join(lexical.items, dense.items, alpha_tree)
-    # Item vectors for text queries use the text alpha (the cosine is what matters).
-    items_text = join(lexical.items, dense.items, alpha_text)
-    space = Space(items, lambda qs: join(lexical.text(qs), dense.text(qs), alpha_text))
-    space.items_text = items_text  # type: ignore[attr-defined]
-    return space
+    lex_text = lexical.items if lexical.items_text is None else lexical.items_text
+    assert lexical.text is not None and dense.text is not None
+    lex_q, dense_q = lexical.text, dense.text
+    return Space(join(lexical.items, dense.items, alpha_tree),
+                 lambda qs: join(lex_q(qs), dense_q(qs), alpha_text),
+                 join(lex_text, dense.items, alpha_text))
 
 
 def spaces(items: Items, methods: Sequence[str], made: dict[str, Any], *,
@@ -254,7 +263,7 @@ def text_benchmark(space: Space, items: Items, queries: list[dict[str, str]]) ->
     """btgenbot-dev scores of one method."""
     if space.text is None:
         return {}
-    item_vectors = getattr(space, "items_text", space.items)
+    item_vectors = space.items if space.items_text is None else space.items_text
     ranks = text_ranks(item_vectors, space.text([q["query"] for q in queries]), items.labels,
                        [q["file"] for q in queries])
     return text_scores(ranks)

@@ -108,7 +108,7 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
         self._indexes: dict[str, _LiveIndex] = {}
-        self._lexical: LexicalIndex | None = None
+        self._lexical: dict[str, LexicalIndex] = {}
 
     def close(self) -> None:
         """Release the database connections."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -201,93 +201,133 @@ class IndexesMixin:
 
     # -- the lexical index --------------------------------------------------------------
 
-    def _lexical_path(self) -> Path | None:
+    def _lexical_path(self, profile: str = "tree") -> Path | None:
         from taskkb.fields import FIELDS_VERSION
 
         word = self._index_path("word", "x", "x" * 12)  # the index directory, or None
-        return None if word is None else word.parent / f"lexical-v{FIELDS_VERSION}.idx"
+        return (None if word is None
+                else word.parent / f"lexical-{profile}-v{FIELDS_VERSION}.idx")
 
-    def sync_lexical(self, *, save: bool = False) -> LexicalIndex:
-        """The lexical index, caught up with the store (any process's writes)."""
-        from taskkb.lexical import LexicalIndex
+    def sync_lexical(self, profile: str = "tree", *, save: bool = False) -> LexicalIndex:
+        """The lexical index of a profile (``tree`` for tree queries, ``text`` for text
+        queries; :data:`taskkb.fields.PROFILES`), caught up with the store (any process's
+        writes). The profiles are kept in step: catching one up catches up all of them,
+        reading each changed task once."""
+        from taskkb.fields import PROFILES
 
-        revision = self.store.revision()
-        live = self._lexical
-        if live is not None and live.revision == revision:
+        if profile not in PROFILES:
+            raise TaskKBError(f"unknown lexical profile {profile!r}: "
+                              f"{', '.join(PROFILES)}")
+        live = self._lexical.get(profile)
+        if live is not None and not save and live.revision == self.store.revision():
             return live
-        path = self._lexical_path()
-        if live is None and path is not None and path.exists():
-            try:
-                live = LexicalIndex.load(path)
-            except ValueError:
-                live = None  # unreadable or truncated: rebuilt below
-        changed = False
-        if live is not None and live.revision != revision:
-            live, changed = self._lexical_catch_up(live), True
-        if live is None:
-            live, changed = self._lexical_build(), True
-        self._lexical = live
-        if (save or changed) and path is not None:
-            with contextlib.suppress(OSError):  # a read-only location: kept in memory
-                live.save(path)
-        return live
+        self._sync_lexicals(save=save)
+        return self._lexical[profile]
 
-    def _lexical_docs(self, r: Any, task_ids: Sequence[int] | None = None
-                      ) -> Iterator[tuple[int, Mapping[str, float]]]:
-        from taskkb.fields import stored_terms
-
-        for page in r.text_rows(task_ids):
-            for task_id, tree_id, canonical, xml, is_main in page:
-                yield task_id, stored_terms(tree_id, canonical, xml, is_main)
-
-    def _lexical_build(self) -> LexicalIndex:
-        from taskkb.lexical import LexicalIndex
-
-        with self.store.snapshot() as r:
-            revision = r.revision()
-            return LexicalIndex.build(self._lexical_docs(r), revision)
-
-    def _lexical_catch_up(self, live: LexicalIndex) -> LexicalIndex:
-        """Apply the store's changes since the index's revision; rebuild when that fails."""
+    def _sync_lexicals(self, *, save: bool = False, rebuild: bool = False) -> None:
         import numpy as np
 
-        with self.store.snapshot() as r:
-            revision = r.revision()
-            changed = np.union1d(r.removed_since(live.revision), r.written_since(live.revision))
-            fresh = list(self._lexical_docs(r, changed.tolist()))
-            expected = r.count()
-        updated = live.updated(fresh, remove=changed.tolist(), revision=revision)
-        if len(updated) != expected:  # anything unexpected: the store is the truth
-            return self._lexical_build()
-        return updated
-
-    def rebuild_lexical(self) -> LexicalIndex:
-        """Throw the lexical index away and build it again from the database."""
-        self._lexical = None
-        path = self._lexical_path()
-        if path is not None:
-            path.unlink(missing_ok=True)
-        return self.sync_lexical(save=True)
-
-    def check_lexical(self) -> dict[str, Any]:
-        """Compare the lexical index file with the database, changing nothing."""
+        from taskkb.fields import PROFILES
         from taskkb.lexical import LexicalIndex
 
-        path = self._lexical_path()
-        out: dict[str, Any] = {"method": "lexical", "path": str(path),
-                               "tasks_in_db": self.count(), "revision_db": self.store.revision(),
-                               "tasks_in_index": None, "revision_index": None}
-        if path is None or not path.exists():
-            out["status"] = "missing"
-            return out
-        try:
-            index = LexicalIndex.load(path)
-        except ValueError as exc:
-            out["status"] = f"unreadable ({exc})"
-            return out
-        out["tasks_in_index"] = len(index)
-        out["revision_index"] = index.revision
-        ok = index.revision == out["revision_db"] and len(index) == out["tasks_in_db"]
-        out["status"] = "ok" if ok else "behind the database"
+        paths = {p: self._lexical_path(p) for p in PROFILES}
+        current: dict[str, LexicalIndex | None] = {}
+        for profile, path in paths.items():
+            live = None if rebuild else self._lexical.get(profile)
+            if live is None and not rebuild and path is not None and path.exists():
+                try:
+                    live = LexicalIndex.load(path)
+                except ValueError:
+                    live = None  # unreadable or truncated: rebuilt below
+            current[profile] = live
+        changed: set[str] = set()
+        with self.store.snapshot() as r:
+            revision = r.revision()
+            expected = r.count()
+            build = [p for p, live in current.items() if live is None]
+            if build:
+                docs = self._lexical_docs(r, build)
+                built = {p: LexicalIndex.build(docs[p], revision) for p in build}
+                current.update(built)
+                changed.update(build)
+            behind: dict[int, list[str]] = {}
+            for p, live in current.items():
+                if live is not None and live.revision != revision:
+                    behind.setdefault(live.revision, []).append(p)
+            for since, profiles in behind.items():
+                ids = np.union1d(r.removed_since(since), r.written_since(since)).tolist()
+                docs = self._lexical_docs(r, profiles, ids)
+                for p in profiles:
+                    live = current[p]
+                    assert live is not None
+                    current[p] = live.updated(docs[p], remove=ids, revision=revision)
+                changed.update(profiles)
+        wrong = any(live is None or len(live) != expected for live in current.values())
+        if wrong and not rebuild:  # anything unexpected: the store is the truth
+            self._sync_lexicals(save=save, rebuild=True)
+            return
+        for p, live in current.items():
+            assert live is not None
+            self._lexical[p] = live
+            path = paths[p]
+            if (save or p in changed) and path is not None:
+                with contextlib.suppress(OSError):  # a read-only location: kept in memory
+                    live.save(path)
+
+    def _lexical_docs(self, r: Any, profiles: Sequence[str],
+                      task_ids: Sequence[int] | None = None
+                      ) -> dict[str, list[tuple[int, Mapping[str, float]]]]:
+        """Each profile's ``(task id, terms)`` of the tasks (all, or ``task_ids``); every
+        task's fields are read once."""
+        from taskkb.fields import field_terms, stored_fields
+
+        out: dict[str, list[tuple[int, Mapping[str, float]]]] = {p: [] for p in profiles}
+        for page in r.text_rows(task_ids):
+            for task_id, tree_id, canonical, xml, is_main in page:
+                fields = stored_fields(tree_id, canonical, xml, is_main)
+                for p in profiles:
+                    out[p].append((task_id, field_terms(fields, p)))
         return out
 
+    def rebuild_lexical(self) -> LexicalIndex:
+        """Throw the lexical indexes (every profile) away and build them again from the
+        database; returns the tree profile's."""
+        from taskkb.fields import PROFILES
+
+        for path in (self._lexical_path(p) for p in PROFILES):
+            if path is not None:
+                path.unlink(missing_ok=True)
+        self._lexical.clear()
+        self._sync_lexicals(save=True, rebuild=True)
+        return self._lexical["tree"]
+
+    def check_lexical(self) -> dict[str, Any]:
+        """Compare the lexical index files with the database, changing nothing; ``status``
+        is "ok" when every profile's is (each is under ``profiles``)."""
+        from taskkb.fields import PROFILES
+        from taskkb.lexical import LexicalIndex
+
+        count, revision = self.count(), self.store.revision()
+        profiles: dict[str, dict[str, Any]] = {}
+        for profile in PROFILES:
+            path = self._lexical_path(profile)
+            one: dict[str, Any] = {"path": str(path), "tasks_in_index": None,
+                                   "revision_index": None}
+            profiles[profile] = one
+            if path is None or not path.exists():
+                one["status"] = "missing"
+                continue
+            try:
+                index = LexicalIndex.load(path)
+            except ValueError as exc:
+                one["status"] = f"unreadable ({exc})"
+                continue
+            one["tasks_in_index"] = len(index)
+            one["revision_index"] = index.revision
+            ok = index.revision == revision and len(index) == count
+            one["status"] = "ok" if ok else "behind the database"
+        worst = next((p for p in profiles.values() if p["status"] != "ok"), profiles["tree"])
+        return {"method": "lexical", "path": profiles["tree"]["path"], "tasks_in_db": count,
+                "revision_db": revision, "tasks_in_index": worst["tasks_in_index"],
+                "revision_index": worst["revision_index"], "status": worst["status"],
+                "profiles": profiles}

@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     import numpy as np
 
     from taskkb.index import VectorIndex
-    from taskkb.lexical import QueryVector
+    from taskkb.lexical import LexicalIndex, QueryVector
 
 
 
@@ -127,18 +127,21 @@ class QueriesMixin:
                                       exclude=() if own is None else (own,))
         return results
 
-    def _lexical_query(self, query: Tree | int | str) -> tuple[QueryVector, Tree | None]:
-        """The lexical query vector, and the query tree when there is one."""
+    def _lexical_query(self, query: Tree | int | str
+                       ) -> tuple[LexicalIndex, QueryVector, Tree | None]:
+        """The lexical index for this kind of query (its profile), the query's vector in
+        it, and the query tree when there is one."""
         from taskkb.fields import text_terms, tree_terms
 
-        lexical = self.sync_lexical()
+        if isinstance(query, str):
+            lexical = self.sync_lexical("text")
+            return lexical, lexical.query(text_terms(query)), None
+        lexical = self.sync_lexical("tree")
         if isinstance(query, int):
-            self.get(query)  # an unknown id is the user's mistake
-            return lexical.row_vector(query), self.get(query).tree()
-        if isinstance(query, Tree):
-            resolved = self._resolve_for_query(query)
-            return lexical.query(tree_terms(resolved)), resolved
-        return lexical.query(text_terms(query)), None
+            task = self.get(query)  # an unknown id is the user's mistake
+            return lexical, lexical.row_vector(query), task.tree()
+        resolved = self._resolve_for_query(query)
+        return lexical, lexical.query(tree_terms(resolved)), resolved
 
     def _similar_fused(self, query: Tree | int | str, k: int, method: str, measure: Measure,
                        category: str | None, explain: bool, dense: str) -> list[Result]:
@@ -153,8 +156,7 @@ class QueriesMixin:
         if method == "lexical" and measure == "magnitude":
             raise TaskKBError("--measure magnitude needs a dense vector: use --method hybrid "
                               "or a dense method")
-        q, _ = self._lexical_query(query)
-        lexical = self.sync_lexical()
+        lexical, q, _ = self._lexical_query(query)
         own = query if isinstance(query, int) else None
         if isinstance(query, Tree):
             same = self.store.ids_by_content_hash([self._resolve_for_query(query).content_hash])
@@ -243,8 +245,7 @@ class QueriesMixin:
 
         if not results:
             return results
-        q, qtree = self._lexical_query(query)
-        lexical = self.sync_lexical()
+        lexical, q, qtree = self._lexical_query(query)
         ids = [r.id for r in results]
         lex_scores, lex_ranks = lexical.rank_of(q, ids, exclude=exclude)
         dense_part: dict[int, tuple[float, int]] = {}
