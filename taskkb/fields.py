@@ -69,6 +69,7 @@ _TREE_ELEMENT = re.compile(
 )
 _ID_ATTR = re.compile(r"""\bID\s*=\s*(?:"([^"]*)"|'([^']*)')""")
 _LEAFY = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
+_LEAFY_NAMES = frozenset(k.value for k in _LEAFY)
 
 
 @lru_cache(maxsize=1)
@@ -90,7 +91,12 @@ def analyze(words: Iterable[str]) -> list[str]:
 
 def words_of(text: str) -> list[str]:
     """The words of any text (an ID, a value, a comment), split as IDs are, lowercased."""
-    return split_identifier(text)
+    return list(_split(text))
+
+
+@lru_cache(maxsize=262_144)  # IDs, names and values repeat across trees
+def _split(text: str) -> tuple[str, ...]:
+    return tuple(split_identifier(text))
 
 
 def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
@@ -152,14 +158,16 @@ def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = 
 
 
 def _node_fields(kind: Kind, node_id: str, name: str | None,
-                 ports: Iterable[tuple[str, str]], f: dict[str, list[str]]) -> None:
-    if kind in _LEAFY:
-        f["leaf"] += words_of(node_id)
-        f["whole"].append(node_id.lower())
-    else:
-        f["control"] += words_of(node_id)
-    if name:
-        f["name"] += words_of(name)
+                 ports: Iterable[tuple[str, str]], f: dict[str, list[str]],
+                 ports_only: bool = False) -> None:
+    if not ports_only:
+        if kind in _LEAFY:
+            f["leaf"] += words_of(node_id)
+            f["whole"].append(node_id.lower())
+        else:
+            f["control"] += words_of(node_id)
+        if name:
+            f["name"] += words_of(name)
     for key, value in ports:
         if key.lower() in DESCRIPTION_KEYS:
             f["description"] += words_of(value)
@@ -262,3 +270,81 @@ def stored_terms(tree_id: str, canonical_json: str, source_xml: str | None, is_m
                  profile: str = "tree") -> Counter[str]:
     """A stored task's weighted index terms, from its row."""
     return field_terms(stored_fields(tree_id, canonical_json, source_xml, is_main), profile)
+
+
+class TermTable:
+    """The distinct pieces of many trees (a node, a parent > child edge, a tree ID, a
+    comment), each analysed once: a tree's term counts are the sum of its pieces', so a
+    knowledge base of a million trees that share their nodes is analysed at the cost of
+    its distinct nodes (:func:`taskkb.lexical.count_matrix` sums them with a sparse
+    product)."""
+
+    def __init__(self) -> None:
+        self._ids: dict[tuple[Any, ...], int] = {}
+        self.fields: list[dict[str, list[str]]] = []
+        self._terms: dict[str, list[Counter[str]]] = {}
+
+    def __len__(self) -> int:
+        return len(self.fields)
+
+    def _unit(self, key: tuple[Any, ...], field: str, words: Iterable[str]) -> int:
+        found = self._ids.get(key)
+        if found is None:
+            found = self._ids[key] = len(self.fields)
+            self.fields.append({field: list(words)})
+        return found
+
+    def _port(self, key: str, value: str) -> int:
+        found = self._ids.get(("p", key, value))
+        if found is None:
+            f: dict[str, list[str]] = {name: [] for name in ("key", "port", "description")}
+            _node_fields(Kind.CONTROL, "", None, ((key, value),), f, ports_only=True)
+            found = self._ids["p", key, value] = len(self.fields)
+            self.fields.append(f)
+        return found
+
+    def stored_units(self, tree_id: str, canonical_json: str, source_xml: str | None,
+                     is_main: bool) -> list[int]:
+        """The pieces of a stored task (with repeats), from its row."""
+        data = json.loads(canonical_json)
+        ids = self._ids
+        units = [self._unit(("t", tree_id), "tree", words_of(tree_id))]
+        stack = [data["root"]]
+        while stack:
+            node = stack.pop()
+            kind, nid = node["kind"], node["id"]
+            leafy = kind in _LEAFY_NAMES
+            unit = ids.get(("i", leafy, nid))
+            if unit is None:
+                unit = self._unit(("i", leafy, nid), "leaf" if leafy else "control",
+                                  words_of(nid))
+                if leafy:
+                    self.fields[unit]["whole"] = [nid.lower()]
+            units.append(unit)
+            name = node.get("name")
+            if name:
+                units.append(self._unit(("m", name), "name", words_of(name)))
+            ports = node.get("ports")
+            if ports:
+                for key, value in (ports.items() if isinstance(ports, dict) else ports):
+                    unit = ids.get(("p", key, value))
+                    units.append(self._port(key, value) if unit is None else unit)
+            children = node.get("children")
+            if children:
+                parent = nid.lower()
+                for c in children:
+                    edge = f"{parent}>{c['id'].lower()}"
+                    unit = ids.get(("e", edge))
+                    units.append(self._unit(("e", edge), "edge", (edge,))
+                                 if unit is None else unit)
+                stack.extend(reversed(children))
+        for text in task_comments(source_xml, tree_id, is_main):
+            units.append(self._unit(("c", text), "comment", words_of(text)))
+        return units
+
+    def terms(self, profile: str) -> list[Counter[str]]:
+        """Each piece's weighted term counts under a profile (computed once per piece)."""
+        done = self._terms.setdefault(profile, [])
+        for f in self.fields[len(done):]:
+            done.append(field_terms(f, profile))
+        return done

@@ -15,10 +15,14 @@ applies the same transform with numpy (a test checks it against scikit-learn's).
 
 from __future__ import annotations
 
+import bisect
 import json
+import mmap
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -92,51 +96,82 @@ class LexicalIndex:
                 remove: Iterable[int] = (), revision: int | None = None) -> LexicalIndex:
         """A new index: this one without ``remove`` (and without the ids of ``docs``), plus
         ``docs``; TF-IDF re-fitted over all rows (idf depends on every task)."""
+        docs = list(docs)
+        vocab: list[str] = []
+        column: dict[str, int] = {}
+        r, c, v = [], [], []
+        for row, (_, terms) in enumerate(docs):
+            for term, count in terms.items():
+                if count > 0:
+                    col = column.get(term)
+                    if col is None:
+                        col = column[term] = len(vocab)
+                        vocab.append(term)
+                    r.append(row)
+                    c.append(col)
+                    v.append(count)
         from scipy import sparse
 
-        docs = list(docs)
-        gone = np.array(sorted({int(i) for i in remove} | {int(i) for i, _ in docs}),
-                        dtype=np.int64)
+        counts = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
+                                   shape=(len(docs), len(vocab)))
+        ids = np.array([i for i, _ in docs], dtype=np.int64)
+        return self.updated_counts(ids, counts, vocab, remove, revision)
+
+    def updated_counts(self, ids: np.ndarray, counts: Any, vocab: Sequence[str],
+                       remove: Iterable[int] = (), revision: int | None = None
+                       ) -> LexicalIndex:
+        """:meth:`updated` with the new rows given as a count matrix (scipy CSR, one row per
+        id, columns ``vocab``)."""
+        from scipy import sparse
+
+        ids = np.asarray(ids, dtype=np.int64)
+        gone = np.union1d(np.fromiter((int(i) for i in remove), dtype=np.int64), ids)
         old = sparse.csc_matrix((self.counts, self.rows, self.indptr),
                                 shape=(len(self.ids), len(self.vocab))).tocsr()
         keep = ~np.isin(self.ids, gone)
         old = old[keep]
-        ids = self.ids[keep]
-        vocab = list(self.vocab)
+        all_vocab = list(self.vocab)
         column = dict(self.columns)
-        r, c, v = [], [], []
-        for row, (_, terms) in enumerate(docs):
-            for term, count in terms.items():
-                if count <= 0:
-                    continue
-                col = column.get(term)
-                if col is None:
-                    col = column[term] = len(vocab)
-                    vocab.append(term)
-                r.append(row)
-                c.append(col)
-                v.append(count)
-        new = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
-                                shape=(len(docs), len(vocab)))
-        old.resize((old.shape[0], len(vocab)))
-        counts = sparse.vstack([old, new], format="csr")
-        ids = np.concatenate([ids, np.array([i for i, _ in docs], dtype=np.int64)])
-        order = np.argsort(ids, kind="stable")
-        ids, counts = ids[order], counts[order]
-        # Terms no task has any more are dropped, so the vocabulary does not only grow.
-        used = np.flatnonzero(counts.getnnz(axis=0) > 0)
-        if len(used) != len(vocab):
-            counts = counts[:, used]
-            vocab = [vocab[i] for i in used]
-        weights, idf = tfidf(counts)
-        counts_csc = counts.tocsc()
-        counts_csc.sort_indices()
-        weights_csc = weights.tocsc()
-        weights_csc.sort_indices()
-        return LexicalIndex(ids, vocab, counts_csc.indptr.astype(np.int64),
-                            counts_csc.indices.astype(np.int32),
-                            counts_csc.data.astype(np.float32),
-                            weights_csc.data.astype(np.float32), idf,
+        mapping = np.empty(len(vocab), dtype=np.int64)
+        for j, term in enumerate(vocab):
+            col = column.get(term)
+            if col is None:
+                col = column[term] = len(all_vocab)
+                all_vocab.append(term)
+            mapping[j] = col
+        new = sparse.csr_matrix((counts.data.astype(np.float32), mapping[counts.indices],
+                                 counts.indptr), shape=(counts.shape[0], len(all_vocab)))
+        old.resize((old.shape[0], len(all_vocab)))
+        merged = sparse.vstack([old, new], format="csr")
+        merged.sum_duplicates()
+        row_ids = np.concatenate([self.ids[keep], ids])
+        if len(row_ids) > 1 and not bool(np.all(row_ids[1:] > row_ids[:-1])):
+            order = np.argsort(row_ids, kind="stable")
+            row_ids, merged = row_ids[order], merged[order]
+        # Terms no task has any more are dropped, so the vocabulary does not only grow; the
+        # vocabulary is kept sorted, so that a query looks terms up by bisection.
+        used = np.flatnonzero(np.bincount(merged.indices, minlength=len(all_vocab)) > 0)
+        by_term = sorted(used.tolist(), key=all_vocab.__getitem__)
+        if by_term != list(range(len(all_vocab))):
+            merged = merged[:, by_term]
+            all_vocab = [all_vocab[i] for i in by_term]
+        weights, idf = tfidf(merged)
+        merged.sort_indices()
+        weights.sort_indices()
+        if not (np.array_equal(merged.indptr, weights.indptr)
+                and np.array_equal(merged.indices, weights.indices)):
+            raise AssertionError("TF-IDF changed the sparsity of the counts")
+        # One transposition for both arrays (same sparsity): each entry's position rides
+        # along as the data.
+        position = sparse.csr_matrix((np.arange(1, weights.nnz + 1, dtype=np.float64),
+                                      weights.indices, weights.indptr), shape=weights.shape)
+        by_column = position.tocsc()
+        by_column.sort_indices()
+        at = by_column.data.astype(np.int64) - 1
+        return LexicalIndex(row_ids, all_vocab, by_column.indptr.astype(np.int64),
+                            by_column.indices.astype(np.int32),
+                            merged.data.astype(np.float32)[at],
+                            weights.data.astype(np.float32)[at], idf,
                             self.revision if revision is None else revision)
 
     # -- reading -------------------------------------------------------------------------
@@ -162,13 +197,17 @@ class LexicalIndex:
         """Number of stored (task, term) pairs."""
         return len(self.rows)
 
+    def column_of(self, term: str) -> int | None:
+        """The column of a term, or None (the vocabulary is sorted: no dict to build)."""
+        at = bisect.bisect_left(self.vocab, term)
+        return at if at < len(self.vocab) and self.vocab[at] == term else None
+
     def query(self, terms: Mapping[str, float]) -> QueryVector:
         """The TF-IDF vector of a query's term counts, as the index weighs its rows
         (sublinear tf, this index's idf, unit norm; unknown terms dropped)."""
-        columns = self.columns
         cols, tfs, unknown = [], [], 0
         for term, count in terms.items():
-            col = columns.get(term)
+            col = self.column_of(term)
             if col is None:
                 unknown += 1
             elif count > 0:
@@ -183,18 +222,14 @@ class LexicalIndex:
         return QueryVector(c, w / float(np.linalg.norm(w)), unknown)
 
     def scores(self, q: QueryVector) -> np.ndarray:
-        """The cosine of every row with the query, ``(n,)`` in row order."""
+        """The cosine of every row with the query, ``(n,)`` in row order: the query's
+        terms' postings, one column at a time (a row occurs once in a column)."""
         out = np.zeros(len(self.ids), dtype=np.float64)
-        if q.empty:
-            return out
-        starts, ends = self.indptr[q.columns], self.indptr[q.columns + 1]
-        lengths = ends - starts
-        if lengths.sum() == 0:
-            return out
-        at = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-        pos = np.arange(int(lengths.sum())) + at
-        contrib = self.weights[pos].astype(np.float64) * np.repeat(q.weights, lengths)
-        return np.bincount(self.rows[pos], weights=contrib, minlength=len(self.ids))
+        indptr, rows, weights = self.indptr, self.rows, self.weights
+        for col, w in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
+            lo, hi = int(indptr[col]), int(indptr[col + 1])
+            out[rows[lo:hi]] += w * weights[lo:hi]
+        return out
 
     def search(self, q: QueryVector, k: int, *, exclude: Iterable[int] = (),
                allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -285,8 +320,10 @@ class LexicalIndex:
     def load(cls, path: Path) -> LexicalIndex:
         """Read a file written by :meth:`save`; ValueError when anything is off."""
         try:
-            raw = path.read_bytes()
-            if not raw.startswith(_MAGIC):
+            with open(path, "rb") as fh:
+                size = os.fstat(fh.fileno()).st_size
+                raw = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+            if not raw[: len(_MAGIC)] == _MAGIC:
                 raise ValueError("not a taskkb lexical index file")
             at = len(_MAGIC)
             (head_len,) = np.frombuffer(raw[at : at + 8], dtype="<i8")
@@ -315,8 +352,42 @@ class LexicalIndex:
                 or len(counts) != len(rows) or len(weights) != len(rows)
                 or (len(indptr) and int(indptr[-1]) != len(rows))):
             raise ValueError(f"lexical index {path}: inconsistent ({manifest})")
+        # rows, counts and weights stay views of the mapped file: a query reads only its
+        # terms' postings from disk.
         return cls(ids.astype(np.int64), vocab, indptr.astype(np.int64), rows, counts,
                    weights, idf.astype(np.float64), manifest.revision)
+
+
+def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mapping[str, float]]
+                 ) -> tuple[Any, list[str]]:
+    """Documents' term counts as the sum of their pieces' (see
+    :class:`taskkb.fields.TermTable`): ``(scipy CSR (docs, terms), vocabulary)``, by one
+    sparse product of the document-piece incidence and the piece-term matrix."""
+    from scipy import sparse
+
+    vocab: list[str] = []
+    column: dict[str, int] = {}
+    r, c, v = [], [], []
+    for unit, terms in enumerate(unit_terms):
+        for term, count in terms.items():
+            col = column.get(term)
+            if col is None:
+                col = column[term] = len(vocab)
+                vocab.append(term)
+            r.append(unit)
+            c.append(col)
+            v.append(count)
+    pieces = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
+                               shape=(len(unit_terms), len(vocab)))
+    lengths = np.fromiter((len(u) for u in doc_units), dtype=np.int64, count=len(doc_units))
+    flat = np.fromiter((i for u in doc_units for i in u), dtype=np.int64,
+                       count=int(lengths.sum()))
+    rows = np.repeat(np.arange(len(doc_units)), lengths)
+    incidence = sparse.csr_matrix((np.ones(len(flat), np.float32), (rows, flat)),
+                                  shape=(len(doc_units), len(unit_terms)))
+    counts = (incidence @ pieces).tocsr()
+    counts.eliminate_zeros()
+    return counts, vocab
 
 
 def tfidf(counts):  # scipy CSR in, (CSR, idf) out
@@ -330,4 +401,4 @@ def tfidf(counts):  # scipy CSR in, (CSR, idf) out
     return weights.tocsr(), np.asarray(transformer.idf_, dtype=np.float64)
 
 
-__all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "tfidf"]
+__all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "count_matrix", "tfidf"]

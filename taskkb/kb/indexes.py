@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -246,21 +246,23 @@ class IndexesMixin:
             expected = r.count()
             build = [p for p, live in current.items() if live is None]
             if build:
-                docs = self._lexical_docs(r, build)
-                built = {p: LexicalIndex.build(docs[p], revision) for p in build}
-                current.update(built)
+                ids, counts = self._lexical_counts(r, build)
+                for p in build:
+                    current[p] = LexicalIndex.empty(revision).updated_counts(
+                        ids, *counts[p], revision=revision)
                 changed.update(build)
             behind: dict[int, list[str]] = {}
             for p, live in current.items():
                 if live is not None and live.revision != revision:
                     behind.setdefault(live.revision, []).append(p)
             for since, profiles in behind.items():
-                ids = np.union1d(r.removed_since(since), r.written_since(since)).tolist()
-                docs = self._lexical_docs(r, profiles, ids)
+                gone = np.union1d(r.removed_since(since), r.written_since(since)).tolist()
+                ids, counts = self._lexical_counts(r, profiles, gone)
                 for p in profiles:
                     live = current[p]
                     assert live is not None
-                    current[p] = live.updated(docs[p], remove=ids, revision=revision)
+                    current[p] = live.updated_counts(ids, *counts[p], remove=gone,
+                                                     revision=revision)
                 changed.update(profiles)
         wrong = any(live is None or len(live) != expected for live in current.values())
         if wrong and not rebuild:  # anything unexpected: the store is the truth
@@ -274,20 +276,25 @@ class IndexesMixin:
                 with contextlib.suppress(OSError):  # a read-only location: kept in memory
                     live.save(path)
 
-    def _lexical_docs(self, r: Any, profiles: Sequence[str],
-                      task_ids: Sequence[int] | None = None
-                      ) -> dict[str, list[tuple[int, Mapping[str, float]]]]:
-        """Each profile's ``(task id, terms)`` of the tasks (all, or ``task_ids``); every
-        task's fields are read once."""
-        from taskkb.fields import field_terms, stored_fields
+    def _lexical_counts(self, r: Any, profiles: Sequence[str],
+                        task_ids: Sequence[int] | None = None
+                        ) -> tuple[np.ndarray, dict[str, tuple[Any, list[str]]]]:
+        """The task ids (all, or ``task_ids`` still stored) and each profile's count matrix
+        and vocabulary; each task's row is read once, each distinct piece analysed once."""
+        import numpy as np
 
-        out: dict[str, list[tuple[int, Mapping[str, float]]]] = {p: [] for p in profiles}
+        from taskkb.fields import TermTable
+        from taskkb.lexical import count_matrix
+
+        table = TermTable()
+        ids: list[int] = []
+        units: list[list[int]] = []
         for page in r.text_rows(task_ids):
             for task_id, tree_id, canonical, xml, is_main in page:
-                fields = stored_fields(tree_id, canonical, xml, is_main)
-                for p in profiles:
-                    out[p].append((task_id, field_terms(fields, p)))
-        return out
+                ids.append(task_id)
+                units.append(table.stored_units(tree_id, canonical, xml, is_main))
+        counts = {p: count_matrix(units, table.terms(p)) for p in profiles}
+        return np.array(ids, dtype=np.int64), counts
 
     def rebuild_lexical(self) -> LexicalIndex:
         """Throw the lexical indexes (every profile) away and build them again from the
