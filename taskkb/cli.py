@@ -14,7 +14,7 @@ from taskkb.errors import TaskKBError
 
 METHOD_CHOICE = click.Choice(["word", "sentence", "typed"])
 INDEX_CHOICE = click.Choice(["word", "sentence", "typed", "lexical"])
-DEFAULT_SEARCH = "word"  # taskkb.kb.DEFAULT_SEARCH (not imported: the CLI starts fast)
+DEFAULT_SEARCH = "hybrid"  # taskkb.kb.DEFAULT_SEARCH (not imported: the CLI starts fast)
 
 
 class _Group(click.Group):

@@ -16,7 +16,7 @@ query with no lexical match gets the dense answers).
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -41,14 +41,6 @@ class Fused:
     score: float
     lexical: float
     dense: float
-
-
-@dataclass
-class Signals:
-    """What each signal said about the answers (for ``--explain``)."""
-
-    lexical_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    dense_cosines: dict[int, float] = field(default_factory=dict)
 
 
 def dense_cosines(index: VectorIndex, vector: np.ndarray, ids: Iterable[int]) -> dict[int, float]:
@@ -77,7 +69,8 @@ def fuse(
     """The ``k`` best tasks by the fused score, best first (ties: lower id first)."""
     exclude = [int(i) for i in exclude]
     want = max(pool, k)
-    lex_ids, _ = lexical.search(q, want, exclude=exclude, allow=allow)
+    all_lex = lexical.scores(q)
+    lex_ids, _ = lexical.top(all_lex, want, exclude=exclude, allow=allow)
     candidates = set(lex_ids.tolist())
     if float(np.linalg.norm(vector)) > 0 and len(index):
         hits = index.search(np.asarray(vector)[None, :], want, exclude=exclude, allow=allow)[0]
@@ -85,23 +78,17 @@ def fuse(
     if not candidates:
         return []
     ids = np.array(sorted(candidates), dtype=np.int64)
-    all_lex = lexical.scores(q)
-    rows = np.searchsorted(lexical.ids, ids)
-    rows_ok = (rows < len(lexical.ids)) & (lexical.ids[np.minimum(rows, len(lexical.ids) - 1)]
-                                          == ids) if len(lexical.ids) else np.zeros(len(ids), bool)
-    lex = np.where(rows_ok, all_lex[np.minimum(rows, max(len(all_lex) - 1, 0))]
-                   if len(all_lex) else 0.0, 0.0)
+    lex = np.zeros(len(ids))
+    if len(lexical.ids):
+        rows = np.minimum(np.searchsorted(lexical.ids, ids), len(lexical.ids) - 1)
+        hit = lexical.ids[rows] == ids
+        lex[hit] = all_lex[rows[hit]]
     present = [int(i) for i in ids if int(i) in index]
     cos = dense_cosines(index, vector, present)
     dense = np.array([cos.get(int(i), 0.0) for i in ids])
     score = (1 - alpha) * lex + alpha * dense
     order = np.lexsort((ids, -score))[:k]
     return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]
-
-
-def rank_among(scores: np.ndarray, value: float) -> int:
-    """1 + how many scores beat ``value``."""
-    return 1 + int(np.sum(scores > value))
 
 
 def explanation(

@@ -235,7 +235,11 @@ class LexicalIndex:
                allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` best task ids and their cosines, best first (ties: lower id first);
         tasks with no shared term are not answers."""
-        s = self.scores(q)
+        return self.top(self.scores(q), k, exclude=exclude, allow=allow)
+
+    def top(self, s: np.ndarray, k: int, *, exclude: Iterable[int] = (),
+            allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`search` over scores already computed (``scores(q)``)."""
         mask = s > 0
         banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
         if len(banned):

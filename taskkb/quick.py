@@ -28,7 +28,7 @@ def similar_by_id(
 ) -> list[Result] | None:
     """The answers of ``KnowledgeBase.similar(task_id, k)``, or None when this path cannot
     give them exactly (not SQLite, schema or index not current, unknown id, ...)."""
-    if method != "word" or measure not in ("angular", "magnitude"):
+    if method not in ("word", "hybrid") or measure not in ("angular", "magnitude"):
         return None
     path = sqlite_file(db)
     if path is None or not path.is_file():
@@ -38,7 +38,7 @@ def similar_by_id(
     except sqlite3.Error:
         return None
     try:
-        return _answer(con, path, task_id, k, measure, index_kind)
+        return _answer(con, path, task_id, k, measure, index_kind, method)
     except (sqlite3.Error, ValueError, OSError):
         return None
     finally:
@@ -46,7 +46,7 @@ def similar_by_id(
 
 
 def _answer(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: str,
-            index_kind: str) -> list[Result] | None:
+            index_kind: str, method: str) -> list[Result] | None:
     import numpy as np
 
     from taskkb.encoders.words import word_model_identity
@@ -75,16 +75,60 @@ def _answer(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     if (manifest.revision, manifest.model, manifest.kind) != (revision, model_key, index_kind):
         return None
     vector = np.frombuffer(found[0], dtype="<f4").astype(np.float32)
+    if method == "hybrid":
+        return _hybrid(con, path, task_id, k, measure, revision, index, vector)
     ranked = rank_hits(index, vector, k, measure, exclude=(task_id,))  # type: ignore[arg-type]
     if not ranked:
         return None
-    ids = [r[0] for r in ranked]
-    marks = ",".join("?" * len(ids))
-    rows = {r[0]: r for r in con.execute(
-        f"SELECT id, tree_id, category, source FROM tasks WHERE id IN ({marks})", ids)}
-    if len(rows) != len(ids):
+    rows = _rows(con, [r[0] for r in ranked])
+    if rows is None:
         return None
     return [
-        Result(rank, tid, rows[tid][1], rows[tid][2], score, angular, magnitude, rows[tid][3])
+        Result(rank, tid, rows[tid][0], rows[tid][1], score, angular, magnitude, rows[tid][2])
         for rank, (tid, score, angular, magnitude) in enumerate(ranked, start=1)
     ]
+
+
+def _rows(con: sqlite3.Connection, ids: list[int]) -> dict[int, tuple] | None:
+    """(tree ID, category, source) of each id; None when one is missing."""
+    if not ids:
+        return {}
+    marks = ",".join("?" * len(ids))
+    rows = {r[0]: r[1:] for r in con.execute(
+        f"SELECT id, tree_id, category, source FROM tasks WHERE id IN ({marks})", ids)}
+    return rows if len(rows) == len(ids) else None
+
+
+def _hybrid(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: str,
+            revision: int, index, vector) -> list[Result] | None:
+    """``similar(task_id, method="hybrid")`` from the saved lexical (tree profile) and word
+    indexes, when both reflect the store's revision."""
+    import json
+
+    from taskkb import hybrid
+    from taskkb.fields import FIELDS_VERSION, stored_terms
+    from taskkb.kb.common import RERANK_POOL
+    from taskkb.kb.queries import fused_results, order_fused
+    from taskkb.lexical import LexicalIndex
+
+    file = index_dir_of(path) / f"lexical-tree-v{FIELDS_VERSION}.idx"
+    if not file.exists():
+        return None
+    lexical = LexicalIndex.load(file)
+    (count,) = con.execute("SELECT count(*) FROM tasks").fetchone()
+    if lexical.revision != revision or len(lexical) != count:
+        return None
+    row = con.execute("SELECT tree_id, canonical_json, source_xml, meta FROM tasks "
+                      "WHERE id = ?", (task_id,)).fetchone()
+    if row is None:
+        return None
+    is_main = bool(json.loads(row[3] or "{}").get("main", False))
+    q = lexical.query(stored_terms(row[0], row[1], row[2], is_main, "tree"))
+    pool = k * RERANK_POOL if measure == "magnitude" else k
+    fused = hybrid.fuse(lexical, q, index, vector, pool, hybrid.ALPHA_TREE,
+                        exclude=(task_id,), pool=max(hybrid.POOL, pool))
+    fused = order_fused(fused, k, measure, index, vector)  # type: ignore[arg-type]
+    rows = _rows(con, [f.task_id for f in fused])
+    if rows is None or not fused:
+        return None
+    return fused_results(fused, rows, "hybrid", measure, index, vector)  # type: ignore[arg-type]

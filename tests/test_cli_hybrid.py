@@ -126,3 +126,11 @@ def test_index_check_lexical(tmp_path: Path) -> None:
     assert broken.returncode == 1 and "unreadable" in broken.stdout
     ok(db, "similar", "--text", "slice the salmon", "--method", "lexical")
     assert taskkb(db, "index", "check", "--method", "lexical").returncode == 0
+
+
+def test_the_cli_default_method_is_the_knowledge_bases() -> None:
+    """The CLI spells the default out (it does not import the knowledge base to start fast);
+    the two must agree."""
+    from taskkb import cli, kb
+
+    assert cli.DEFAULT_SEARCH == kb.DEFAULT_SEARCH

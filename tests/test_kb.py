@@ -70,7 +70,7 @@ def test_ingest_dedup_and_similar(kb: KnowledgeBase, tmp_path: Path):
     assert (again.stored, again.duplicates, again.updated) == (0, 12, 0)
     assert kb.count() == 12
     # A stored task queried by id: itself excluded, the rest ranked by Eq. (4).
-    results = kb.similar(1, k=5)
+    results = kb.similar(1, k=5, method="word")
     assert len(results) == 5 and all(r.id != 1 for r in results)
     query = stored_vector(kb, 1)
     scores = [angular_similarity(query, stored_vector(kb, r.id)) for r in results]

@@ -367,3 +367,41 @@ def test_stemming_makes_word_forms_meet() -> None:
     assert not q.empty and q.unknown == 0
     ids, _ = index.search(q, 5)
     assert ids.tolist() == [1]
+
+
+CORPORA = Path(__file__).resolve().parents[1].parent / "shared" / "corpora"
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("profile", ["tree", "text"])
+def test_pieces_sum_to_each_trees_own_terms(profile: str) -> None:
+    """The knowledge base's fast path (TermTable pieces summed by count_matrix) gives every
+    real tree exactly the terms of the direct path (stored_terms), comments included."""
+    from taskkb.errors import TaskKBError
+    from taskkb.fields import TermTable, stored_terms
+    from taskkb.formats import read_file
+    from taskkb.lexical import count_matrix
+
+    files = sorted((CORPORA / "btgenbot-dev" / "trees").glob("*.xml"))
+    files += sorted((CORPORA / "ghzouli-btcpp").glob("*.xml"))[:150]
+    if not files:
+        pytest.skip(f"{CORPORA} is absent")
+    table, units, expected = TermTable(), [], []
+    for path in files:
+        try:
+            doc = read_file(path)
+        except TaskKBError:
+            continue
+        xml = path.read_text(encoding="utf-8", errors="replace")
+        main = doc.main.id if doc.main is not None else None
+        for tree in doc.trees:
+            row = (tree.id, tree.canonical_json(), xml, tree.id == main)
+            units.append(table.stored_units(*row))
+            expected.append(stored_terms(*row, profile))
+    assert len(units) > 300
+    counts, vocab = count_matrix(units, table.terms(profile))
+    for j, want in enumerate(expected):
+        lo, hi = counts.indptr[j], counts.indptr[j + 1]
+        got = {vocab[c]: float(v) for c, v in zip(counts.indices[lo:hi], counts.data[lo:hi],
+                                                 strict=True)}
+        assert got == {t: float(c) for t, c in want.items() if c}, j

@@ -27,12 +27,13 @@ def db(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.mark.parametrize("method", ["word", "hybrid"])
 @pytest.mark.parametrize("measure", ["angular", "magnitude"])
-def test_same_answers_as_the_knowledge_base(db: Path, measure: str) -> None:
+def test_same_answers_as_the_knowledge_base(db: Path, measure: str, method: str) -> None:
     with KnowledgeBase(db) as kb:
         for task_id in (1, 17, 44):
-            full = kb.similar(task_id, 7, measure=measure)
-            fast = similar_by_id(str(db), task_id, 7, measure=measure)
+            full = kb.similar(task_id, 7, measure=measure, method=method)
+            fast = similar_by_id(str(db), task_id, 7, measure=measure, method=method)
             assert fast is not None
             assert [(r.id, r.tree, r.category, r.source) for r in fast] == \
                 [(r.id, r.tree, r.category, r.source) for r in full]
@@ -54,3 +55,16 @@ def test_steps_aside_when_it_cannot_answer_exactly(db: Path, tmp_path: Path) -> 
     for f in (db.parent / "kb.sqlite.index").glob("*.faiss"):
         f.write_bytes(b"broken")
     assert similar_by_id(str(db), 1, 5) is None
+
+
+def test_hybrid_steps_aside_when_the_lexical_index_is_behind(db: Path) -> None:
+    assert similar_by_id(str(db), 1, 5, method="hybrid") is None  # never built
+    with KnowledgeBase(db) as kb:
+        kb.similar(1, 5, method="hybrid")  # builds and saves it
+    assert similar_by_id(str(db), 1, 5, method="hybrid") is not None
+    with KnowledgeBase(db) as kb:
+        kb.store.add_tasks([store.TaskRecord.from_tree(
+            Tree("Newer", Node(Kind.ACTION, "GrindSeam")), "-")])
+        kb.sync_index("word", save=True)  # the word index catches up, the lexical not
+    assert similar_by_id(str(db), 1, 5, method="hybrid") is None
+    assert similar_by_id(str(db), 1, 5, method="word") is not None

@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 Measure = Literal["angular", "magnitude"]
 SEARCH_METHODS = ("hybrid", "lexical", "word", "sentence", "typed")
 """What ``similar`` accepts: the paper's dense methods, the lexical index, or both fused."""
-DEFAULT_SEARCH = "word"
+DEFAULT_SEARCH = "hybrid"
 DENSE_FOR_HYBRID = "word"
 MANIFEST_NAME = "manifest.json"
 DEFAULT_BATCH = 1000

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from taskkb.errors import TaskKBError
@@ -11,10 +11,9 @@ from taskkb.tree import Tree
 if TYPE_CHECKING:
     import numpy as np
 
+    from taskkb.hybrid import Fused
     from taskkb.index import VectorIndex
     from taskkb.lexical import LexicalIndex, QueryVector
-
-
 
 from taskkb.kb.common import (  # noqa: F401
     COLLECT_EVERY,
@@ -131,7 +130,7 @@ class QueriesMixin:
                        ) -> tuple[LexicalIndex, QueryVector, Tree | None]:
         """The lexical index for this kind of query (its profile), the query's vector in
         it, and the query tree when there is one."""
-        from taskkb.fields import text_terms, tree_terms
+        from taskkb.fields import stored_terms, text_terms, tree_terms
 
         if isinstance(query, str):
             lexical = self.sync_lexical("text")
@@ -139,7 +138,11 @@ class QueriesMixin:
         lexical = self.sync_lexical("tree")
         if isinstance(query, int):
             task = self.get(query)  # an unknown id is the user's mistake
-            return lexical, lexical.row_vector(query), task.tree()
+            # The task's own terms, from its row: its TF-IDF row, without a scan of the
+            # index for it.
+            terms = stored_terms(task.tree_id, task.canonical_json, task.source_xml,
+                                 bool(task.meta.get("main", False)), "tree")
+            return lexical, lexical.query(terms), task.tree()
         resolved = self._resolve_for_query(query)
         return lexical, lexical.query(tree_terms(resolved)), resolved
 
@@ -198,33 +201,10 @@ class QueriesMixin:
                        index: VectorIndex | None, vector: np.ndarray | None,
                        query: Tree | int | str, explain: bool, dense: str,
                        exclude: tuple[int, ...] = ()) -> list[Result]:
-        import numpy as np
-
-        from taskkb.similarity import angular_from_cosine
-
-        ids = [f.task_id for f in fused]
-        magnitude: dict[int, float | None] = dict.fromkeys(ids)
-        if index is not None and vector is not None:
-            qnorm = float(np.linalg.norm(vector))
-            norms = index.norm_of(np.array(ids, dtype=np.int64))
-            for tid, n in zip(ids, norms.tolist(), strict=True):
-                biggest = max(n, qnorm)
-                magnitude[tid] = 1 - abs(n - qnorm) / biggest if biggest > 0 else 1.0
-        if measure == "magnitude":
-            order = sorted(range(len(fused)), key=lambda i: (-(magnitude[ids[i]] or 0.0), i))
-            fused = [fused[i] for i in order[:k]]
-        fused = fused[:k]
-        rows = {t.id: t for t in self.store.get_task_summaries([f.task_id for f in fused])}
-        results = []
-        for f in fused:
-            task = rows.get(f.task_id)
-            if task is None:
-                continue  # removed by another process since the index was caught up
-            cos = f.dense if method == "hybrid" else f.lexical
-            score = magnitude[f.task_id] if measure == "magnitude" else f.score
-            results.append(Result(len(results) + 1, task.id, task.tree_id, task.category,
-                                  float(score), float(angular_from_cosine(np.array(cos))),
-                                  magnitude[f.task_id], task.source))
+        fused = order_fused(fused, k, measure, index, vector)
+        rows = {t.id: (t.tree_id, t.category, t.source)
+                for t in self.store.get_task_summaries([f.task_id for f in fused])}
+        results = fused_results(fused, rows, method, measure, index, vector)
         if explain:
             results = self._explained(results, query, method, dense=dense, vector=vector,
                                       exclude=exclude)
@@ -327,6 +307,56 @@ class QueriesMixin:
                                   magnitude, task.source))
         return results
 
+
+
+def _magnitudes(ids: Sequence[int], index: VectorIndex | None, vector: np.ndarray | None
+                ) -> dict[int, float | None]:
+    """Eq. (5) of the dense vectors of ``ids`` against the query's (None without one)."""
+    import numpy as np
+
+    out: dict[int, float | None] = dict.fromkeys(ids)
+    if index is not None and vector is not None:
+        qnorm = float(np.linalg.norm(vector))
+        norms = index.norm_of(np.array(ids, dtype=np.int64))
+        for tid, n in zip(ids, norms.tolist(), strict=True):
+            biggest = max(n, qnorm)
+            out[tid] = 1 - abs(n - qnorm) / biggest if biggest > 0 else 1.0
+    return out
+
+
+def order_fused(fused: list[Fused], k: int, measure: Measure, index: VectorIndex | None,
+                vector: np.ndarray | None) -> list[Fused]:
+    """The best ``k`` of a fused pool: as ranked, or re-ranked by Eq. (5) (ties: as
+    ranked)."""
+    if measure == "magnitude":
+        magnitude = _magnitudes([f.task_id for f in fused], index, vector)
+        order = sorted(range(len(fused)),
+                       key=lambda i: (-(magnitude[fused[i].task_id] or 0.0), i))
+        fused = [fused[i] for i in order]
+    return fused[:k]
+
+
+def fused_results(fused: list[Fused], rows: Mapping[int, tuple[str, str | None, str]],
+                  method: str, measure: Measure, index: VectorIndex | None,
+                  vector: np.ndarray | None) -> list[Result]:
+    """Results of fused answers; ``rows`` gives each task's (tree ID, category, source); a
+    task missing there (removed since) is left out."""
+    import numpy as np
+
+    from taskkb.similarity import angular_from_cosine
+
+    magnitude = _magnitudes([f.task_id for f in fused], index, vector)
+    results = []
+    for f in fused:
+        row = rows.get(f.task_id)
+        if row is None:
+            continue  # removed by another process since the index was caught up
+        cos = f.dense if method == "hybrid" else f.lexical
+        score = magnitude[f.task_id] if measure == "magnitude" else f.score
+        results.append(Result(len(results) + 1, f.task_id, row[0], row[1], float(score),
+                              float(angular_from_cosine(np.array(cos))),
+                              magnitude[f.task_id], row[2]))
+    return results
 
 
 def rank_hits(
