@@ -83,9 +83,9 @@ def fuse(
         rows = np.minimum(np.searchsorted(lexical.ids, ids), len(lexical.ids) - 1)
         hit = lexical.ids[rows] == ids
         lex[hit] = all_lex[rows[hit]]
-    present = [int(i) for i in ids if int(i) in index]
-    cos = dense_cosines(index, vector, present)
-    dense = np.array([cos.get(int(i), 0.0) for i in ids])
+    present = ids[index.contains(ids)]
+    cos = dense_cosines(index, vector, present.tolist())
+    dense = np.array([cos.get(int(i), 0.0) for i in ids.tolist()])
     score = (1 - alpha) * lex + alpha * dense
     order = np.lexsort((ids, -score))[:k]
     return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]

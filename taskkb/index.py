@@ -137,12 +137,20 @@ class VectorIndex:
         at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
         return np.where(self._ids[at] == ids, self._norms[at], 0.0)
 
+    def contains(self, ids: np.ndarray) -> np.ndarray:
+        """For each id, whether the index holds it (vectorised ``in``)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self._ids) == 0:
+            return np.zeros(len(ids), dtype=bool)
+        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
+        return self._ids[at] == ids
+
     def unit_vectors(self, ids: np.ndarray) -> np.ndarray:
         """The stored (unit) vectors of ids that are in the index, ``(n, dim)`` float64."""
-        out = np.zeros((len(ids), self.dim), dtype=np.float64)
-        for j, task_id in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
-            out[j] = self._faiss.reconstruct(int(task_id))
-        return out
+        ids = np.ascontiguousarray(ids, dtype=np.int64)
+        if len(ids) == 0:
+            return np.zeros((0, self.dim), dtype=np.float64)
+        return np.asarray(self._faiss.reconstruct_batch(ids), dtype=np.float64)
 
     def search(
         self,

@@ -29,7 +29,7 @@ import numpy as np
 from taskkb.fields import FIELDS_VERSION
 from taskkb.index import _atomic_write
 
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
 _MAGIC = b"TASKKB-LEXICAL-1\n"
 
 
@@ -62,10 +62,42 @@ class QueryVector:
         return len(self.columns) == 0
 
 
+class Vocabulary(Sequence[str]):
+    """The sorted terms of a loaded index, read from the file's bytes on demand: a query
+    looks up its few terms by bisection without building a list of every term."""
+
+    def __init__(self, blob: bytes | memoryview, offsets: np.ndarray) -> None:
+        self._blob = blob
+        self._offsets = offsets  # int64 (n + 1,): term i is blob[offsets[i]:offsets[i+1]]
+
+    def __len__(self) -> int:
+        return len(self._offsets) - 1
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return bytes(self._blob[int(self._offsets[i]) : int(self._offsets[i + 1])]).decode()
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sequence) or isinstance(other, str | bytes):
+            return NotImplemented
+        return len(self) == len(other) and list(self) == list(other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __iter__(self):
+        blob, at = bytes(self._blob), self._offsets.tolist()
+        return (blob[at[i] : at[i + 1]].decode() for i in range(len(self)))
+
+
 class LexicalIndex:
     """TF-IDF rows of task ids, stored by term (CSC), with the raw counts to re-fit."""
 
-    def __init__(self, ids: np.ndarray, vocab: list[str], indptr: np.ndarray,
+    def __init__(self, ids: np.ndarray, vocab: Sequence[str], indptr: np.ndarray,
                  rows: np.ndarray, counts: np.ndarray, weights: np.ndarray, idf: np.ndarray,
                  revision: int = 0) -> None:
         self.ids = ids  # int64 (n,), ascending: row -> task id
@@ -310,10 +342,14 @@ class LexicalIndex:
     def save(self, path: Path) -> None:
         """Manifest, vocabulary and arrays as one file, written atomically."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        vocab = "\n".join(self.vocab).encode("utf-8")
+        terms = [t.encode("utf-8") for t in self.vocab]
+        vocab = b"".join(terms)  # term i is vocab[offsets[i]:offsets[i + 1]]
+        offsets = np.zeros(len(terms) + 1, dtype="<i8")
+        offsets[1:] = np.cumsum(np.fromiter((len(t) for t in terms), dtype=np.int64,
+                                            count=len(terms)))
         arrays = [self.ids.astype("<i8"), self.indptr.astype("<i8"), self.idf.astype("<f8"),
                   self.rows.astype("<i4"), self.counts.astype("<f4"),
-                  self.weights.astype("<f4")]
+                  self.weights.astype("<f4"), offsets]
         head = json.dumps({"manifest": asdict(self.manifest()), "vocab_bytes": len(vocab),
                            "lengths": [len(a) for a in arrays]}).encode()
         parts = [_MAGIC, np.array([len(head)], dtype="<i8").tobytes(), head, vocab]
@@ -336,12 +372,13 @@ class LexicalIndex:
             at += int(head_len)
             manifest = LexicalManifest(**head["manifest"])
             vocab_bytes = int(head["vocab_bytes"])
-            text = raw[at : at + vocab_bytes].decode("utf-8")
-            vocab = text.split("\n") if text else []
+            if at + vocab_bytes > len(raw):
+                raise ValueError("truncated")
+            blob = memoryview(raw)[at : at + vocab_bytes]
             at += vocab_bytes
             arrays = []
-            for dtype, n in zip(("<i8", "<i8", "<f8", "<i4", "<f4", "<f4"), head["lengths"],
-                                strict=True):
+            for dtype, n in zip(("<i8", "<i8", "<f8", "<i4", "<f4", "<f4", "<i8"),
+                                head["lengths"], strict=True):
                 size = np.dtype(dtype).itemsize * int(n)
                 if at + size > len(raw):
                     raise ValueError("truncated")
@@ -349,7 +386,12 @@ class LexicalIndex:
                 at += size
         except (OSError, ValueError, TypeError, KeyError, UnicodeDecodeError) as exc:
             raise ValueError(f"unreadable lexical index {path}: {exc}") from None
-        ids, indptr, idf, rows, counts, weights = arrays
+        ids, indptr, idf, rows, counts, weights, offsets = arrays
+        vocab = Vocabulary(blob, offsets)
+        if (len(offsets) != manifest.terms + 1
+                or (len(offsets) and int(offsets[-1]) != vocab_bytes)
+                or (len(offsets) > 1 and bool(np.any(np.diff(offsets) < 0)))):
+            raise ValueError(f"lexical index {path}: inconsistent vocabulary")
         if (manifest.version != MANIFEST_VERSION or len(ids) != manifest.count
                 or len(vocab) != manifest.terms or len(indptr) != len(vocab) + 1
                 or len(rows) != manifest.postings or len(idf) != len(vocab)
