@@ -20,11 +20,11 @@ at a time with ``time.perf_counter`` around :meth:`taskkb.kb.KnowledgeBase.simil
 
 Each kind is timed in its own loop, the kinds interleaved round-robin in blocks of 20
 queries so that a drift in the (shared) machine's speed touches all of them alike. It
-prints p50/p90/p99 in ms per kind, the lexical index file's size against the FAISS word
-index file's, and the time :meth:`~taskkb.kb.KnowledgeBase.rebuild_lexical` takes from
-scratch (read every task's text from the store, analyse, fit TF-IDF, save; skipped with
-``--no-rebuild``). ``bench/machine_speed.py``'s loop is run before and after and printed
-beside the numbers.
+prints p50/p90/p99 in ms per kind, the lexical index files' sizes (one per profile, ``text``
+and ``tree``, since commit 81a3f83) against the FAISS word index file's, and the time
+:meth:`~taskkb.kb.KnowledgeBase.rebuild_lexical` takes from scratch (read every task's text
+from the store, analyse, fit TF-IDF, save; skipped with ``--no-rebuild``).
+``bench/machine_speed.py``'s loop is run before and after and printed beside the numbers.
 
 Quick check: ``python bench/bench_hybrid.py KB.sqlite --queries 20``.
 """
@@ -118,18 +118,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     kb = KnowledgeBase(args.db)
     t_open = time.perf_counter() - t0
+    try:  # one lexical index per profile (text, tree) since 81a3f83; one before
+        from taskkb.fields import PROFILES
+        profiles = list(PROFILES)
+    except ImportError:
+        profiles = []
     lexical_path = kb._lexical_path()
+    index_dir = lexical_path.parent if lexical_path is not None else None
     had_lexical = lexical_path is not None and lexical_path.exists()
     t0 = time.perf_counter()
     index = kb.sync_index("word")
     t_word = time.perf_counter() - t0
     t0 = time.perf_counter()
-    lexical = kb.sync_lexical()
+    lexicals = {p: kb.sync_lexical(p) for p in profiles} if profiles else {
+        "": kb.sync_lexical()}
     t_lex = time.perf_counter() - t0
     n = kb.count()
+    sizes = "; ".join(f"{p or 'one index'}: {len(lx.vocab):,} terms, {lx.postings:,} "
+                      f"postings" for p, lx in lexicals.items())
     print(f"{n:,} tasks; open {t_open:.2f} s; word index synced in {t_word:.2f} s; lexical "
-          f"index {'loaded and caught up' if had_lexical else 'built and saved'} in "
-          f"{t_lex:.2f} s ({len(lexical.vocab):,} terms, {lexical.postings:,} postings)\n")
+          f"index{'es' if len(lexicals) > 1 else ''} "
+          f"{'loaded and caught up' if had_lexical else 'built and saved'} in "
+          f"{t_lex:.2f} s ({sizes})\n")
 
     rng = np.random.default_rng(args.seed)
     with kb.store.snapshot() as r:
@@ -168,9 +178,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"machine_speed loop {loop_before:.2f} s before, {loop_after:.2f} s after the "
           f"queries")
 
-    word_files = sorted(p for p in (lexical_path.parent.glob("word-*.faiss")
-                                    if lexical_path is not None else []))
-    print(f"\nlexical index file {lexical_path}: {mb(lexical_path)}")
+    lexical_files = sorted(index_dir.glob("lexical-*.idx")) if index_dir else []
+    word_files = sorted(index_dir.glob("word-*.faiss")) if index_dir else []
+    print()
+    for p in lexical_files:
+        print(f"lexical index file {p}: {mb(p)}")
+    if len(lexical_files) > 1:
+        print(f"lexical index files together: "
+              f"{sum(p.stat().st_size for p in lexical_files) / 1e6:,.1f} MB")
     for p in word_files:
         print(f"word (FAISS) index file {p}: {mb(p)}")
     print(f"FAISS index in memory: {len(index):,} vectors of {index.dim} dimensions")
@@ -179,8 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         t0 = time.perf_counter()
         rebuilt = kb.rebuild_lexical()
         t_build = time.perf_counter() - t0
-        print(f"\nrebuild_lexical() from scratch: {t_build:.1f} s for {len(rebuilt):,} tasks "
-              f"({len(rebuilt) / t_build:,.0f} tasks/s), file {mb(lexical_path)}; "
+        what = f"every profile ({', '.join(profiles)})" if profiles else "one index"
+        print(f"\nrebuild_lexical() from scratch, {what}: {t_build:.1f} s for "
+              f"{len(rebuilt):,} tasks ({len(rebuilt) / t_build:,.0f} tasks/s); "
               f"machine_speed loop {loop_b:.2f} s before")
     kb.close()
     return 0
