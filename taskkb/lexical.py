@@ -153,57 +153,72 @@ class LexicalIndex:
                        remove: Iterable[int] = (), revision: int | None = None
                        ) -> LexicalIndex:
         """:meth:`updated` with the new rows given as a count matrix (scipy CSR, one row per
-        id, columns ``vocab``)."""
-        from scipy import sparse
+        id, columns ``vocab``).
 
+        A merge, not a rebuild: the stored postings are already sorted by (term, row) and
+        stay so, the few new ones are sorted and inserted, and the weights of all are
+        re-derived from the counts in a few passes over the postings (numpy, no
+        scikit-learn: see :func:`tfidf_weights`)."""
         ids = np.asarray(ids, dtype=np.int64)
+        n_old = len(self.ids)
         gone = np.union1d(np.fromiter((int(i) for i in remove), dtype=np.int64), ids)
-        old = sparse.csc_matrix((self.counts, self.rows, self.indptr),
-                                shape=(len(self.ids), len(self.vocab))).tocsr()
-        keep = ~np.isin(self.ids, gone)
-        old = old[keep]
-        all_vocab = list(self.vocab)
-        column = dict(self.columns)
-        mapping = np.empty(len(vocab), dtype=np.int64)
-        for j, term in enumerate(vocab):
-            col = column.get(term)
-            if col is None:
-                col = column[term] = len(all_vocab)
-                all_vocab.append(term)
-            mapping[j] = col
-        new = sparse.csr_matrix((counts.data.astype(np.float32), mapping[counts.indices],
-                                 counts.indptr), shape=(counts.shape[0], len(all_vocab)))
-        old.resize((old.shape[0], len(all_vocab)))
-        merged = sparse.vstack([old, new], format="csr")
-        merged.sum_duplicates()
+        # Rows: the kept old ones and the new ones, in ascending id order.
+        keep = ~np.isin(self.ids, gone) if len(gone) else np.ones(n_old, dtype=bool)
+        order = np.argsort(ids, kind="stable")
+        ids = ids[order]
         row_ids = np.concatenate([self.ids[keep], ids])
-        if len(row_ids) > 1 and not bool(np.all(row_ids[1:] > row_ids[:-1])):
-            order = np.argsort(row_ids, kind="stable")
-            row_ids, merged = row_ids[order], merged[order]
-        # Terms no task has any more are dropped, so the vocabulary does not only grow; the
-        # vocabulary is kept sorted, so that a query looks terms up by bisection.
-        used = np.flatnonzero(np.bincount(merged.indices, minlength=len(all_vocab)) > 0)
-        by_term = sorted(used.tolist(), key=all_vocab.__getitem__)
-        if by_term != list(range(len(all_vocab))):
-            merged = merged[:, by_term]
-            all_vocab = [all_vocab[i] for i in by_term]
-        weights, idf = tfidf(merged)
-        merged.sort_indices()
-        weights.sort_indices()
-        if not (np.array_equal(merged.indptr, weights.indptr)
-                and np.array_equal(merged.indices, weights.indices)):
-            raise AssertionError("TF-IDF changed the sparsity of the counts")
-        # One transposition for both arrays (same sparsity): each entry's position rides
-        # along as the data.
-        position = sparse.csr_matrix((np.arange(1, weights.nnz + 1, dtype=np.float64),
-                                      weights.indices, weights.indptr), shape=weights.shape)
-        by_column = position.tocsc()
-        by_column.sort_indices()
-        at = by_column.data.astype(np.int64) - 1
-        return LexicalIndex(row_ids, all_vocab, by_column.indptr.astype(np.int64),
-                            by_column.indices.astype(np.int32),
-                            merged.data.astype(np.float32)[at],
-                            weights.data.astype(np.float32)[at], idf,
+        row_order = np.argsort(row_ids, kind="stable")
+        row_ids = row_ids[row_order]
+        position = np.empty(len(row_ids), dtype=np.int64)
+        position[row_order] = np.arange(len(row_ids))
+        old_row = np.full(n_old, -1, dtype=np.int64)
+        old_row[np.flatnonzero(keep)] = position[: int(keep.sum())]
+        new_row = np.empty(len(ids), dtype=np.int64)
+        new_row[order] = position[int(keep.sum()):]  # new row j (as given) -> final row
+        # Terms: the sorted union; old columns move up by the new terms sorted before them.
+        known = [self.column_of(t) for t in vocab]
+        fresh = sorted({t for t, c in zip(vocab, known, strict=True) if c is None})
+        inserted = np.array([bisect.bisect_left(self.vocab, t) for t in fresh], dtype=np.int64)
+        shift = np.searchsorted(inserted, np.arange(len(self.vocab)), side="right")
+        old_col = np.arange(len(self.vocab), dtype=np.int64) + shift
+        fresh_col = inserted + np.arange(len(fresh), dtype=np.int64)
+        fresh_at = dict(zip(fresh, fresh_col.tolist(), strict=True))
+        mapping = np.array([old_col[c] if c is not None else fresh_at[t]
+                            for t, c in zip(vocab, known, strict=True)], dtype=np.int64)
+        all_vocab = list(self.vocab)
+        for at, term in zip(fresh_col.tolist(), fresh, strict=True):
+            all_vocab.insert(at, term)
+        # Postings: old ones (kept rows, remapped: still sorted), new ones (sorted), merged.
+        old_cols = np.repeat(old_col, np.diff(self.indptr))
+        old_rows = old_row[self.rows]
+        alive = old_rows >= 0
+        width = max(len(row_ids), 1)
+        old_key = old_cols[alive] * width + old_rows[alive]
+        old_count = np.asarray(self.counts, dtype=np.float32)[alive]
+        lengths = np.diff(counts.indptr)
+        new_key = (mapping[counts.indices] * width
+                   + np.repeat(new_row, lengths)) if counts.nnz else np.zeros(0, np.int64)
+        new_count = np.asarray(counts.data, dtype=np.float32)
+        by_key = np.argsort(new_key, kind="stable")
+        new_key, new_count = new_key[by_key], new_count[by_key]
+        if len(new_key) > 1 and bool(np.any(new_key[1:] == new_key[:-1])):
+            new_key, start = np.unique(new_key, return_index=True)
+            new_count = np.add.reduceat(new_count, start)
+        where = np.searchsorted(old_key, new_key)
+        keys = np.insert(old_key, where, new_key)
+        all_counts = np.insert(old_count, where, new_count)
+        cols, rows = keys // width, keys % width
+        # Terms no task has any more are dropped, so the vocabulary does not only grow.
+        df = np.bincount(cols, minlength=len(all_vocab))
+        used = df > 0
+        if not bool(used.all()):
+            cols = (np.cumsum(used) - 1)[cols]
+            all_vocab = [t for t, u in zip(all_vocab, used.tolist(), strict=True) if u]
+            df = df[used]
+        indptr = np.concatenate([[0], np.cumsum(df)]).astype(np.int64)
+        weights, idf = tfidf_weights(rows, cols, all_counts, df, len(row_ids))
+        return LexicalIndex(row_ids, all_vocab, indptr, rows.astype(np.int32),
+                            all_counts.astype(np.float32), weights.astype(np.float32), idf,
                             self.revision if revision is None else revision)
 
     # -- reading -------------------------------------------------------------------------
@@ -436,15 +451,20 @@ def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mappin
     return counts, vocab
 
 
-def tfidf(counts):  # scipy CSR in, (CSR, idf) out
-    """scikit-learn's TF-IDF of a count matrix (sublinear tf, smooth idf, l2 rows)."""
-    from sklearn.feature_extraction.text import TfidfTransformer
+def tfidf_weights(rows: np.ndarray, cols: np.ndarray, counts: np.ndarray, df: np.ndarray,
+                  n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The TF-IDF weight of each posting and the idf of each term, exactly as
+    scikit-learn's ``TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")``
+    computes them (``tests/test_lexical.py`` checks it against scikit-learn): tf
+    ``1 + ln(count)``, idf ``ln((1 + n) / (1 + df)) + 1``, each row scaled to unit norm.
+    Written with numpy rather than called, because scikit-learn takes a second to import and
+    re-fits by rebuilding the whole matrix: catching the index up after a small write would
+    cost more than the write."""
+    idf = np.log((1.0 + n) / (1.0 + df.astype(np.float64))) + 1.0
+    w = (1.0 + np.log(counts.astype(np.float64))) * idf[cols]
+    norms = np.sqrt(np.bincount(rows, weights=w * w, minlength=n))
+    return w / np.where(norms > 0, norms, 1.0)[rows], idf
 
-    if counts.shape[0] == 0 or counts.shape[1] == 0:
-        return counts.astype(np.float64), np.zeros(counts.shape[1])
-    transformer = TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")
-    weights = transformer.fit_transform(counts)
-    return weights.tocsr(), np.asarray(transformer.idf_, dtype=np.float64)
 
-
-__all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "count_matrix", "tfidf"]
+__all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "Vocabulary", "count_matrix",
+           "tfidf_weights"]

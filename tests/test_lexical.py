@@ -405,3 +405,38 @@ def test_pieces_sum_to_each_trees_own_terms(profile: str) -> None:
         got = {vocab[c]: float(v) for c, v in zip(counts.indices[lo:hi], counts.data[lo:hi],
                                                  strict=True)}
         assert got == {t: float(c) for t, c in want.items() if c}, j
+
+
+def test_weights_and_idf_are_scikit_learns_after_every_update() -> None:
+    """The index derives its weights with numpy (tfidf_weights); scikit-learn's
+    TfidfTransformer, fitted on the same counts, is the oracle, after a build and after each
+    merge of added, replaced and removed rows."""
+    from sklearn.feature_extraction.text import TfidfTransformer
+
+    docs = dict(random_docs(11, 40))
+    index = LexicalIndex.build(docs.items())
+    rng = np.random.default_rng(12)
+    extra = TERMS + [f"late{i}" for i in range(6)]  # terms that arrive later
+    for step in range(6):
+        added = dict(random_docs(20 + step, 5, terms=extra))
+        replaced = dict(random_docs(30 + step, 2, ids=[int(i) for i in
+                                                       rng.choice(sorted(docs), 2, False)],
+                                    terms=extra))
+        removed = [int(i) for i in rng.choice(sorted(docs), 3, replace=False)
+                   if int(i) not in replaced]
+        for i in removed:
+            docs.pop(i)
+        docs.update(added)
+        docs.update(replaced)
+        index = index.updated({**added, **replaced}.items(), remove=removed)
+        ids = sorted(docs)
+        terms = sorted({t for d in docs.values() for t in d})
+        assert index.ids.tolist() == ids and list(index.vocab) == terms
+        counts = matrix([(i, docs[i]) for i in ids], terms)
+        oracle = TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")
+        expected = oracle.fit_transform(counts).toarray()
+        np.testing.assert_allclose(index.idf, oracle.idf_, rtol=1e-12)
+        got = weight_table(index)
+        for r, i in enumerate(ids):
+            for c, t in enumerate(terms):
+                assert got.get((i, t), 0.0) == pytest.approx(expected[r, c], abs=1e-6)
