@@ -440,3 +440,25 @@ def test_weights_and_idf_are_scikit_learns_after_every_update() -> None:
         for r, i in enumerate(ids):
             for c, t in enumerate(terms):
                 assert got.get((i, t), 0.0) == pytest.approx(expected[r, c], abs=1e-6)
+
+
+def test_small_appends_merge_as_a_rebuild_would() -> None:
+    """A small write of new tasks after the stored ones takes the insertion path; its index
+    equals a build of the final set, weight for weight."""
+    base = random_docs(40, 200, ids=list(range(1, 201)))
+    index = LexicalIndex.build(base)
+    docs = dict(base)
+    extra = [*TERMS, "zz-late", "aa-early"]  # new terms sort before and after the old ones
+    for step in range(4):
+        added = random_docs(50 + step, 3, ids=[300 + 10 * step + j for j in range(3)],
+                            terms=extra)
+        docs.update(added)
+        index = index.updated(added)
+        built = LexicalIndex.build(docs.items())
+        assert index.ids.tolist() == built.ids.tolist()
+        assert list(index.vocab) == list(built.vocab)
+        assert index.indptr.tolist() == built.indptr.tolist()
+        assert weight_table(index, "counts") == weight_table(built, "counts")
+        got, want = weight_table(index), weight_table(built)
+        assert got.keys() == want.keys()
+        assert all(got[k] == pytest.approx(want[k], abs=1e-6) for k in want)
