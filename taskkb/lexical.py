@@ -189,25 +189,30 @@ class LexicalIndex:
         for at, term in zip(fresh_col.tolist(), fresh, strict=True):
             all_vocab.insert(at, term)
         # Postings: old ones (kept rows, remapped: still sorted), new ones (sorted), merged.
-        old_cols = np.repeat(old_col, np.diff(self.indptr))
-        old_rows = old_row[self.rows]
-        alive = old_rows >= 0
-        width = max(len(row_ids), 1)
-        old_key = old_cols[alive] * width + old_rows[alive]
-        old_count = np.asarray(self.counts, dtype=np.float32)[alive]
         lengths = np.diff(counts.indptr)
-        new_key = (mapping[counts.indices] * width
-                   + np.repeat(new_row, lengths)) if counts.nnz else np.zeros(0, np.int64)
+        new_cols = mapping[counts.indices] if counts.nnz else np.zeros(0, np.int64)
+        new_rows = np.repeat(new_row, lengths)
         new_count = np.asarray(counts.data, dtype=np.float32)
-        by_key = np.argsort(new_key, kind="stable")
-        new_key, new_count = new_key[by_key], new_count[by_key]
-        if len(new_key) > 1 and bool(np.any(new_key[1:] == new_key[:-1])):
-            new_key, start = np.unique(new_key, return_index=True)
-            new_count = np.add.reduceat(new_count, start)
-        where = np.searchsorted(old_key, new_key)
-        keys = np.insert(old_key, where, new_key)
-        all_counts = np.insert(old_count, where, new_count)
-        cols, rows = keys // width, keys % width
+        unmoved = bool(keep.all()) and bool(np.array_equal(old_row, np.arange(n_old)))
+        if unmoved and 4 * len(new_cols) < len(self.rows):
+            # A small write that moves no stored row (new ids after the old ones, or
+            # replaced rows in place): insert the new postings where they belong.
+            rows, all_counts, cols = self._inserted(old_col, new_cols, new_rows, new_count,
+                                                    len(all_vocab))
+        else:
+            old_cols = np.repeat(old_col, np.diff(self.indptr))
+            old_rows = old_row[self.rows]
+            alive = old_rows >= 0
+            width = max(len(row_ids), 1)
+            old_key = old_cols[alive] * width + old_rows[alive]
+            old_count = np.asarray(self.counts, dtype=np.float32)[alive]
+            new_key = new_cols * width + new_rows
+            by_key = np.argsort(new_key, kind="stable")
+            new_key, new_count = new_key[by_key], new_count[by_key]
+            where = np.searchsorted(old_key, new_key)
+            keys = np.insert(old_key, where, new_key)
+            all_counts = np.insert(old_count, where, new_count)
+            cols, rows = keys // width, keys % width
         # Terms no task has any more are dropped, so the vocabulary does not only grow.
         df = np.bincount(cols, minlength=len(all_vocab))
         used = df > 0
@@ -220,6 +225,31 @@ class LexicalIndex:
         return LexicalIndex(row_ids, all_vocab, indptr, rows.astype(np.int32),
                             all_counts.astype(np.float32), weights.astype(np.float32), idf,
                             self.revision if revision is None else revision)
+
+    def _inserted(self, old_col: np.ndarray, new_cols: np.ndarray, new_rows: np.ndarray,
+                  new_count: np.ndarray, n_terms: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The stored postings with a few new ones inserted in (term, row) order, when no
+        stored row moved: ``(rows, counts, term of each posting)``."""
+        order = np.lexsort((new_rows, new_cols))
+        new_cols, new_rows, new_count = new_cols[order], new_rows[order], new_count[order]
+        # Where each merged column's stored segment starts in the old arrays.
+        segment = np.searchsorted(old_col, new_cols)  # the old column at or after it
+        is_old = (segment < len(old_col)) & (old_col[np.minimum(segment, len(old_col) - 1)]
+                                             == new_cols) if len(old_col) else \
+            np.zeros(len(new_cols), bool)
+        starts = self.indptr[segment]
+        where = starts.copy()
+        for j in np.flatnonzero(is_old).tolist():
+            lo, hi = int(starts[j]), int(self.indptr[segment[j] + 1])
+            where[j] = lo + int(np.searchsorted(self.rows[lo:hi], new_rows[j]))
+        rows = np.insert(np.asarray(self.rows, dtype=np.int64), where, new_rows)
+        counts = np.insert(np.asarray(self.counts, dtype=np.float32), where, new_count)
+        df = np.zeros(n_terms, dtype=np.int64)
+        df[old_col] = np.diff(self.indptr)
+        df += np.bincount(new_cols, minlength=n_terms)
+        cols = np.repeat(np.arange(n_terms), df)
+        return rows, counts, cols
 
     # -- reading -------------------------------------------------------------------------
 
@@ -373,7 +403,8 @@ class LexicalIndex:
 
     @classmethod
     def load(cls, path: Path) -> LexicalIndex:
-        """Read a file written by :meth:`save`; ValueError when anything is off."""
+        """Read a file written by :meth:`save`; ValueError when anything is off. The file is
+        mapped, not read: a query touches only its terms' postings."""
         try:
             with open(path, "rb") as fh:
                 size = os.fstat(fh.fileno()).st_size
@@ -461,9 +492,12 @@ def tfidf_weights(rows: np.ndarray, cols: np.ndarray, counts: np.ndarray, df: np
     re-fits by rebuilding the whole matrix: catching the index up after a small write would
     cost more than the write."""
     idf = np.log((1.0 + n) / (1.0 + df.astype(np.float64))) + 1.0
-    w = (1.0 + np.log(counts.astype(np.float64))) * idf[cols]
-    norms = np.sqrt(np.bincount(rows, weights=w * w, minlength=n))
-    return w / np.where(norms > 0, norms, 1.0)[rows], idf
+    w = np.log(np.asarray(counts, dtype=np.float32))
+    w += 1.0
+    w *= idf.astype(np.float32)[cols]
+    norms = np.sqrt(np.bincount(rows, weights=np.square(w, dtype=np.float64), minlength=n))
+    w /= np.where(norms > 0, norms, 1.0).astype(np.float32)[rows]
+    return w, idf
 
 
 __all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "Vocabulary", "count_matrix",
