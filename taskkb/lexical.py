@@ -301,12 +301,12 @@ class LexicalIndex:
     def scores(self, q: QueryVector) -> np.ndarray:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
         terms' postings, one column at a time (a row occurs once in a column)."""
-        out = np.zeros(len(self.ids), dtype=np.float64)
+        out = np.zeros(len(self.ids), dtype=np.float32)
         indptr, rows, weights = self.indptr, self.rows, self.weights
-        for col, w in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
+        for col, w in zip(q.columns.tolist(), q.weights.astype(np.float32), strict=True):
             lo, hi = int(indptr[col]), int(indptr[col + 1])
             out[rows[lo:hi]] += w * weights[lo:hi]
-        return out
+        return out.astype(np.float64)
 
     def search(self, q: QueryVector, k: int, *, exclude: Iterable[int] = (),
                allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

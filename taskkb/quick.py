@@ -115,8 +115,7 @@ def _hybrid(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     if not file.exists():
         return None
     lexical = LexicalIndex.load(file)
-    (count,) = con.execute("SELECT count(*) FROM tasks").fetchone()
-    if lexical.revision != revision or len(lexical) != count:
+    if lexical.revision != revision:  # its count was checked when it was caught up
         return None
     row = con.execute("SELECT tree_id, canonical_json, source_xml, meta FROM tasks "
                       "WHERE id = ?", (task_id,)).fetchone()
