@@ -16,6 +16,7 @@ applies the same transform with numpy (a test checks it against scikit-learn's).
 from __future__ import annotations
 
 import bisect
+import heapq
 import json
 import mmap
 import os
@@ -185,9 +186,7 @@ class LexicalIndex:
         fresh_at = dict(zip(fresh, fresh_col.tolist(), strict=True))
         mapping = np.array([old_col[c] if c is not None else fresh_at[t]
                             for t, c in zip(vocab, known, strict=True)], dtype=np.int64)
-        all_vocab = list(self.vocab)
-        for at, term in zip(fresh_col.tolist(), fresh, strict=True):
-            all_vocab.insert(at, term)
+        all_vocab = list(heapq.merge(self.vocab, fresh))  # both sorted, no term in both
         # Postings: old ones (kept rows, remapped: still sorted), new ones (sorted), merged.
         lengths = np.diff(counts.indptr)
         new_cols = mapping[counts.indices] if counts.nnz else np.zeros(0, np.int64)
