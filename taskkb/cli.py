@@ -193,7 +193,8 @@ class _NullBar:
 @click.argument("query_file", required=False, type=click.Path(dir_okay=False))
 @click.option("--tree", "tree_id", metavar="ID", help="Which <BehaviorTree> of QUERY_FILE.")
 @click.option("--id", "task_id", type=int, help="Query by a stored task's id.")
-@click.option("--text", help="Query by free text, e.g. 'pick up the cup and pour water'.")
+@click.option("--text", help="Query by free text, e.g. 'pick up the cup and pour water' "
+                             "('-': read it from standard input).")
 @click.option("-k", "k", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--method", default=DEFAULT_SEARCH, show_default=True, metavar="METHOD",
               help="hybrid, lexical (TF-IDF over every text field), or a dense method "
@@ -226,6 +227,8 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
     given = [x is not None for x in (query_file, task_id, text)]
     if sum(given) != 1:
         raise click.UsageError("give exactly one query: a tree file, --id N or --text TEXT")
+    if text == "-":
+        text = _stdin_text()
     results = None
     if task_id is not None and category is None and not explain:
         from taskkb.quick import similar_by_id  # no SQLAlchemy when the index is current
@@ -267,6 +270,18 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
             click.echo(f"   terms     {terms or '-'}")
             click.echo(f"   actions   {', '.join(info.get('shared_actions', [])) or '-'}")
             click.echo(f"   sub-trees {', '.join(info.get('shared_subtrees', [])) or '-'}")
+
+
+def _stdin_text(limit: int = 1 << 20) -> str:
+    """A query text from standard input, read up to a bound (a longer one is refused by
+    the knowledge base in one line, without reading all of it)."""
+    data = sys.stdin.buffer.read(limit + 1)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if len(data) > limit:  # cut in the middle of a character: too long anyway
+            return data[: exc.start].decode("utf-8")
+        raise TaskKBError("the query text on standard input is not UTF-8") from None
 
 
 def _query_tree(ctx: click.Context, ref: str, tree_id: str | None = None):

@@ -134,3 +134,21 @@ def test_the_cli_default_method_is_the_knowledge_bases() -> None:
     from taskkb import cli, kb
 
     assert cli.DEFAULT_SEARCH == kb.DEFAULT_SEARCH
+
+
+def test_text_from_standard_input(db: Path) -> None:
+    """`--text -` reads the query from standard input: the same answers as `--text TEXT`;
+    a 1 MB text (more than a command line can carry) is one line and exit 1."""
+    base = [sys.executable, "-c", "from taskkb.cli import main; main()", "--db", str(db),
+            "similar", "--json", "-k", "4", "--text"]
+    text = "weld the seam of the plates"
+    piped = subprocess.run([*base, "-"], input=text, capture_output=True, text=True,
+                           timeout=300, check=False, cwd=ROOT)
+    assert piped.returncode == 0, piped.stderr
+    given = json.loads(ok(db, "similar", "--json", "-k", "4", "--text", text).stdout)
+    assert json.loads(piped.stdout) == given
+    huge = subprocess.run([*base, "-"], input="weld " * 210_000, capture_output=True,
+                          text=True, timeout=300, check=False, cwd=ROOT)
+    assert huge.returncode == 1 and huge.stdout == ""
+    lines = huge.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error:") and "10,000" in lines[0]
