@@ -230,7 +230,7 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
     if text == "-":
         text = _stdin_text()
     results = None
-    if task_id is not None and category is None and not explain:
+    if task_id is not None and category is None and not explain and dense == "word":
         from taskkb.quick import similar_by_id  # no SQLAlchemy when the index is current
 
         root = ctx.find_root().obj
@@ -273,14 +273,14 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
 
 
 def _stdin_text(limit: int = 1 << 20) -> str:
-    """A query text from standard input, read up to a bound (a longer one is refused by
-    the knowledge base in one line, without reading all of it)."""
+    """A query text from standard input, read up to a bound: a longer one is refused in one
+    line without reading all of it."""
     data = sys.stdin.buffer.read(limit + 1)
+    if len(data) > limit:
+        raise TaskKBError(f"the query text on standard input is over {limit:,} bytes")
     try:
         return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        if len(data) > limit:  # cut in the middle of a character: too long anyway
-            return data[: exc.start].decode("utf-8")
+    except UnicodeDecodeError:
         raise TaskKBError("the query text on standard input is not UTF-8") from None
 
 

@@ -32,6 +32,7 @@ and the rest is stemmed with the Snowball English stemmer (PyStemmer), so that "
 
 from __future__ import annotations
 
+import html
 import json
 import re
 from collections import Counter
@@ -63,11 +64,8 @@ DESCRIPTION_KEYS = frozenset({"_description", "description", "_doc", "doc", "_co
                               "comment", "_note", "note"})
 MAX_QUERY_CHARS = 10_000
 
-_COMMENT = re.compile(r"<!--(.*?)-->", re.S)
-_TREE_ELEMENT = re.compile(
-    r"<BehaviorTree\b([^>]*)>(.*?)</BehaviorTree\s*>|<BehaviorTree\b[^>]*/>", re.S
-)
-_ID_ATTR = re.compile(r"""\bID\s*=\s*(?:"([^"]*)"|'([^']*)')""")
+_ID_ATTR = re.compile(r"""(?:^|\s)ID\s*=\s*(?:"([^"<]*)"|'([^'<]*)')""")
+_TREE_TAG = "<BehaviorTree"
 _LEAFY = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
 _LEAFY_NAMES = frozenset(k.value for k in _LEAFY)
 
@@ -99,46 +97,87 @@ def _split(text: str) -> tuple[str, ...]:
     return tuple(split_identifier(text))
 
 
-def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
-    """The XML comments of a file: by the ID of the ``<BehaviorTree>`` that holds them, and
-    under ``None`` those outside every tree (the file's own). A tree inside a comment (a
-    commented-out tree) is a comment, not a tree."""
-    comments = list(_COMMENT.finditer(xml))
-    if not comments:
-        return {}
-    masked = _masked(xml, comments)
-    spans = []
-    for m in _TREE_ELEMENT.finditer(masked):
-        if m.group(2) is None:
-            continue
-        ident = _ID_ATTR.search(m.group(1) or "")
-        key = (ident.group(1) if ident.group(1) is not None else ident.group(2)) if ident else ""
-        spans.append((m.start(), m.end(), key))
+def scan_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
+    """The XML comments of a file, by the ID of the ``<BehaviorTree>`` that holds them and
+    under ``None`` those outside every tree (the file's own); and how many trees it has.
+
+    One pass over the markup, linear in the text whatever it holds (no backtracking: a file
+    is untrusted): comments, processing instructions and CDATA sections are skipped as
+    wholes, so a tree or a comment inside one of them does not count, and an unclosed one
+    ends the scan. IDs are unescaped as XML does (``C&amp;D`` is the tree ``C&D``).
+    """
     out: dict[str | None, list[str]] = {}
-    at = 0
-    for c in comments:
-        while at < len(spans) and spans[at][1] <= c.start():
-            at += 1
-        inside = at < len(spans) and spans[at][0] <= c.start()
-        out.setdefault(spans[at][2] if inside else None, []).append(c.group(1))
-    return out
+    trees = 0
+    current: str | None = None  # the ID of the tree being read, None outside every tree
+    pos, n = 0, len(xml)
+    while True:
+        at = xml.find("<", pos)
+        if at < 0 or at + 1 >= n:
+            break
+        if xml.startswith("<!--", at):
+            end = xml.find("-->", at + 4)
+            if end < 0:
+                break
+            out.setdefault(current, []).append(xml[at + 4 : end])
+            pos = end + 3
+        elif xml.startswith("<?", at):
+            end = xml.find("?>", at + 2)
+            pos = n if end < 0 else end + 2
+        elif xml.startswith("<![CDATA[", at):
+            end = xml.find("]]>", at + 9)
+            pos = n if end < 0 else end + 3
+        elif xml.startswith(_TREE_TAG, at) and (
+                at + len(_TREE_TAG) < n and xml[at + len(_TREE_TAG)] in " \t\r\n/>"):
+            end = _tag_end(xml, at)
+            if end < 0:
+                break
+            trees += 1
+            head = xml[at + len(_TREE_TAG) : end]
+            if not head.rstrip().endswith("/"):  # <BehaviorTree .../> holds nothing
+                ident = _ID_ATTR.search(head)
+                raw = (ident.group(1) if ident.group(1) is not None else ident.group(2)
+                       ) if ident else ""
+                current = html.unescape(raw)
+            pos = end + 1
+        elif xml.startswith("</BehaviorTree", at):
+            current = None
+            pos = at + 14
+        else:
+            pos = at + 1
+    return out, trees
 
 
-def _masked(xml: str, comments: list[re.Match[str]]) -> str:
-    """The text with every comment blanked (same length, so offsets still hold)."""
-    parts, last = [], 0
-    for c in comments:
-        parts.append(xml[last:c.start()])
-        parts.append(" " * (c.end() - c.start()))
-        last = c.end()
-    parts.append(xml[last:])
-    return "".join(parts)
+def _tag_end(xml: str, at: int) -> int:
+    """The index of the ``>`` that ends the start tag at ``at`` (a ``>`` inside a quoted
+    value skipped), or -1. Linear: each kind of character is looked for forward only, each
+    search remembered until it is passed."""
+    pos = at + 1
+    found = {'"': -2, "'": -2, ">": -2}  # next known position of each, -2: not looked yet
+    while True:
+        for c in found:
+            if found[c] != -1 and found[c] < pos:
+                found[c] = xml.find(c, pos)
+        gt = found[">"]
+        if gt < 0:
+            return -1
+        quotes = [found[q] for q in "\"'" if 0 <= found[q] < gt]
+        if not quotes:
+            return gt
+        q = min(quotes)
+        close = xml.find(xml[q], q + 1)
+        if close < 0:
+            return -1
+        pos = close + 1
+
+
+def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
+    """The comments of a file by tree (see :func:`scan_comments`)."""
+    return scan_comments(xml)[0]
 
 
 def tree_count(xml: str) -> int:
-    """How many ``<BehaviorTree>`` elements a file has, commented-out ones not counted."""
-    comments = list(_COMMENT.finditer(xml))
-    return len(_TREE_ELEMENT.findall(_masked(xml, comments) if comments else xml))
+    """How many ``<BehaviorTree>`` elements a file has (commented-out ones not counted)."""
+    return scan_comments(xml)[1]
 
 
 def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = ()
@@ -245,7 +284,7 @@ def tree_surface_forms(tree: Tree | Node) -> dict[str, str]:
 
 @lru_cache(maxsize=4)  # the tasks of one file come one after another
 def _file_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
-    return comments_by_tree(xml), tree_count(xml)
+    return scan_comments(xml)
 
 
 def task_comments(xml: str | None, tree_id: str, is_main: bool) -> list[str]:

@@ -324,19 +324,24 @@ class LexicalIndex:
             mask &= np.isin(self.ids, allow)
         rows = np.flatnonzero(mask)
         if len(rows) > k:
-            part = np.argpartition(-s[rows], k - 1)[:k]
-            rows = rows[part]
-        rows = rows[np.lexsort((self.ids[rows], -s[rows]))]
+            # Every row that scores at least the k-th best, so that ties at the cut are
+            # broken by id like the others.
+            kth = -np.partition(-s[rows], k - 1)[k - 1]
+            rows = rows[s[rows] >= kth]
+        rows = rows[np.lexsort((self.ids[rows], -s[rows]))][:k]
         return self.ids[rows], s[rows]
 
-    def rank_of(self, q: QueryVector, task_ids: Sequence[int], *, exclude: Iterable[int] = ()
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """The cosine of some tasks with the query and their ranks among all tasks but
-        ``exclude`` (1 = best; a task not in the index gets score 0 and rank 0)."""
+    def rank_of(self, q: QueryVector, task_ids: Sequence[int], *, exclude: Iterable[int] = (),
+                allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The cosine of some tasks with the query and their ranks among all tasks (or those
+        of ``allow``) but ``exclude`` (1 = best; a task not in the index gets score 0 and
+        rank 0)."""
         s = self.scores(q)
         banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
         if len(banned):
             s = np.where(np.isin(self.ids, banned), -np.inf, s)
+        if allow is not None:
+            s = np.where(np.isin(self.ids, allow), s, -np.inf)
         out_s = np.zeros(len(task_ids))
         out_r = np.zeros(len(task_ids), dtype=np.int64)
         for j, tid in enumerate(task_ids):
@@ -433,10 +438,21 @@ class LexicalIndex:
             raise ValueError(f"unreadable lexical index {path}: {exc}") from None
         ids, indptr, idf, rows, counts, weights, offsets = arrays
         vocab = Vocabulary(blob, offsets)
-        if (len(offsets) != manifest.terms + 1
-                or (len(offsets) and int(offsets[-1]) != vocab_bytes)
-                or (len(offsets) > 1 and bool(np.any(np.diff(offsets) < 0)))):
-            raise ValueError(f"lexical index {path}: inconsistent vocabulary")
+        # Cheap checks of everything a query indexes with, so that a damaged file is
+        # rebuilt rather than answered from (or crashed on).
+        try:
+            bytes(blob).decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"lexical index {path}: vocabulary is not UTF-8") from None
+        if (manifest.fields_version != FIELDS_VERSION
+                or len(offsets) != manifest.terms + 1
+                or (len(offsets) and (int(offsets[0]) != 0 or int(offsets[-1]) != vocab_bytes))
+                or (len(offsets) > 1 and bool(np.any(np.diff(offsets) < 0)))
+                or (len(indptr) and int(indptr[0]) != 0)
+                or (len(indptr) > 1 and bool(np.any(np.diff(indptr) < 0)))
+                or (len(ids) > 1 and bool(np.any(np.diff(ids) <= 0)))
+                or (len(rows) and (int(rows.min()) < 0 or int(rows.max()) >= len(ids)))):
+            raise ValueError(f"lexical index {path}: inconsistent")
         if (manifest.version != MANIFEST_VERSION or len(ids) != manifest.count
                 or len(vocab) != manifest.terms or len(indptr) != len(vocab) + 1
                 or len(rows) != manifest.postings or len(idf) != len(vocab)

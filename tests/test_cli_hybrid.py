@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from taskkb.errors import TaskKBError
 from taskkb.kb import KnowledgeBase
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,8 +148,29 @@ def test_text_from_standard_input(db: Path) -> None:
     assert piped.returncode == 0, piped.stderr
     given = json.loads(ok(db, "similar", "--json", "-k", "4", "--text", text).stdout)
     assert json.loads(piped.stdout) == given
-    huge = subprocess.run([*base, "-"], input="weld " * 210_000, capture_output=True,
-                          text=True, timeout=300, check=False, cwd=ROOT)
-    assert huge.returncode == 1 and huge.stdout == ""
-    lines = huge.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error:") and "10,000" in lines[0]
+    for size, said in ((210_000, "bytes"), (4_000, "10,000")):  # 1 MB; 20,000 characters
+        huge = subprocess.run([*base, "-"], input="weld " * size, capture_output=True,
+                              text=True, timeout=300, check=False, cwd=ROOT)
+        assert huge.returncode == 1 and huge.stdout == ""
+        lines = huge.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("Error:") and said in lines[0], lines
+    bad = subprocess.run([*base, "-"], input=b"pick cup \xff" + b"x" * 2_000_000,
+                         capture_output=True, timeout=300, check=False, cwd=ROOT)
+    assert bad.returncode == 1 and bad.stdout == b""  # refused, not cut at the bad byte
+
+
+def test_id_queries_use_the_dense_method_asked_for(tmp_path: Path) -> None:
+    """`--dense` is honoured by `similar --id`: the read-only fast path answers only for
+    word, so on a knowledge base without typed vectors `--dense typed` says so (as the API
+    does) instead of answering with word."""
+    db = tmp_path / "kb.sqlite"
+    with KnowledgeBase(db) as kb:
+        kb.ingest([str(CORPUS / "train")])  # word vectors only
+        want = [(r.id, round(r.score, 6)) for r in kb.similar(1, k=5, dense="word")]
+        with pytest.raises(TaskKBError):
+            kb.similar(1, k=5, dense="typed")
+    got = json.loads(ok(db, "similar", "--id", "1", "-k", "5", "--json").stdout)
+    assert [(r["id"], round(r["score"], 6)) for r in got] == want
+    typed = taskkb(db, "similar", "--id", "1", "-k", "5", "--dense", "typed")
+    assert typed.returncode == 1 and typed.stdout == ""
+    assert typed.stderr.startswith("Error:") and "typed" in typed.stderr

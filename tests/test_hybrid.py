@@ -424,3 +424,24 @@ def test_hybrid_is_as_good_as_each_part_on_every_benchmark() -> None:
             assert r["btgenbot"]["hybrid"][key] >= r["btgenbot"][part][key], (part, key)
         assert (r["separation"]["hybrid"]["nc_accuracy"]
                 >= r["separation"][part]["nc_accuracy"]), part
+
+
+def test_explain_ranks_within_the_category_and_the_fused_score(kb: KnowledgeBase) -> None:
+    """With a category each signal's rank is among that category's tasks; under the
+    magnitude measure the hybrid signal still reports the fused score and rank."""
+    text = "pour water into the cup and stir"
+    plain = kb.similar(text, k=4, method="hybrid", category="cooking", explain=True)
+    assert [r.explain["signals"]["hybrid"]["rank"] for r in plain] == [1, 2, 3, 4]
+    lexical_only = kb.similar(text, k=40, method="lexical", category="cooking")
+    ranks = {r.id: r.explain["signals"]["lexical"]["rank"] for r in plain}
+    checked = 0
+    for r in lexical_only:  # the lexical ranks are those of a lexical search in the category
+        if r.id in ranks:
+            assert ranks[r.id] == r.rank, (r.id, ranks[r.id], r.rank)
+            checked += 1
+    assert checked == len(plain)
+    mag = kb.similar(text, k=4, method="hybrid", measure="magnitude", explain=True)
+    fused = {r.id: r.score for r in kb.similar(text, k=40, method="hybrid")}
+    for r in mag:
+        assert r.explain["signals"]["hybrid"]["score"] == pytest.approx(fused[r.id], abs=1e-6)
+        assert r.score == pytest.approx(r.magnitude)

@@ -462,3 +462,83 @@ def test_small_appends_merge_as_a_rebuild_would() -> None:
         got, want = weight_table(index), weight_table(built)
         assert got.keys() == want.keys()
         assert all(got[k] == pytest.approx(want[k], abs=1e-6) for k in want)
+
+
+def test_comment_scan_on_hostile_text_is_linear_and_right() -> None:
+    """Inputs that made the first, regex-based scan quadratic (an opening with no closing,
+    again and again, about a megabyte of it): each is scanned in one pass (a quadratic scan
+    would not finish), and what is found is right."""
+    from taskkb.fields import scan_comments
+
+    tail = "<BehaviorTree ID='A'><!--kept--></BehaviorTree>"
+    cases = [
+        "<root>" + "<!--" * 250_000,
+        "<root><?junk " + "<!--" * 250_000 + " ?>" + tail,
+        "<root>" + "<BehaviorTree " * 80_000,
+        "<root><BehaviorTree " + 'a="x" ' * 150_000,
+        "<root><BehaviorTree " + "a=\"x\" b='y' " * 80_000 + ">" + tail,
+        "<root>" + "<![CDATA[<!--" * 80_000,
+    ]
+    found = [scan_comments(x) for x in cases]
+    assert found[0] == ({}, 0)
+    assert found[1] == ({"A": ["kept"]}, 1)  # nothing of the processing instruction
+    assert found[2] == ({}, 0) and found[3] == ({}, 0)
+    assert found[4][0] == {"A": ["kept"]} and found[4][1] == 2
+    assert found[5] == ({}, 0)
+
+
+def test_comment_attribution_follows_xml_not_text() -> None:
+    from taskkb.fields import scan_comments, task_comments
+
+    xml = ("<root main_tree_to_execute='C&amp;D'><!-- file note -->"
+           "<![CDATA[ <BehaviorTree ID='Fake'><!-- not a comment --></BehaviorTree> ]]>"
+           "<?pi <!-- nor this --> ?>"
+           "<BehaviorTree note='a > b' ID='C&amp;D'><Sequence><!-- mine --><A/></Sequence>"
+           "</BehaviorTree>"
+           "<BehaviorTree ID=\"Other\"/><!-- after -->"
+           "</root>")
+    comments, trees = scan_comments(xml)
+    assert trees == 2
+    assert comments == {None: [" file note ", " after "], "C&D": [" mine "]}
+    assert task_comments(xml, "C&D", True) == [" mine ", " file note ", " after "]
+    assert task_comments(xml, "Other", False) == []
+
+
+def test_top_breaks_ties_at_the_cut_by_id() -> None:
+    index = LexicalIndex.build([(i, {"t": 1.0}) for i in range(1, 101)])
+    s = np.full(len(index), 0.5)
+    s[[3, 70]] = 0.9  # ids 4 and 71
+    ids, scores = index.top(s, 5)
+    assert ids.tolist() == [4, 71, 1, 2, 3]
+    assert scores.tolist() == [0.9, 0.9, 0.5, 0.5, 0.5]
+
+
+@pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary"])
+def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
+    """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)
+    rather than answer from it or crash on it."""
+    import json as _json
+
+    index = LexicalIndex.build(random_docs(60, 30))
+    path = tmp_path / "x.idx"
+    index.save(path)
+    raw = bytearray(path.read_bytes())
+    head_len = int(np.frombuffer(raw[17:25], dtype="<i8")[0])
+    head = _json.loads(bytes(raw[25 : 25 + head_len]))
+    at = 25 + head_len
+    vocab_at, at = at, at + head["vocab_bytes"]
+    offsets = {}
+    for name, dtype, n in zip(("ids", "indptr", "idf", "rows", "counts", "weights", "offsets"),
+                              ("<i8", "<i8", "<f8", "<i4", "<f4", "<f4", "<i8"),
+                              head["lengths"], strict=True):
+        offsets[name] = at
+        at += np.dtype(dtype).itemsize * n
+    if damage == "row":
+        raw[offsets["rows"] : offsets["rows"] + 4] = np.array([10**6], "<i4").tobytes()
+    elif damage == "indptr":
+        raw[offsets["indptr"] + 8 : offsets["indptr"] + 16] = np.array([10**6], "<i8").tobytes()
+    else:
+        raw[vocab_at] = 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError):
+        LexicalIndex.load(path)

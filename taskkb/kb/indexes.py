@@ -334,7 +334,7 @@ class IndexesMixin:
             ok = index.revision == revision and len(index) == count
             one["status"] = "ok" if ok else "behind the database"
         worst = next((p for p in profiles.values() if p["status"] != "ok"), profiles["tree"])
-        return {"method": "lexical", "path": profiles["tree"]["path"], "tasks_in_db": count,
+        return {"method": "lexical", "path": worst["path"], "tasks_in_db": count,
                 "revision_db": revision, "tasks_in_index": worst["tasks_in_index"],
                 "revision_index": worst["revision_index"], "status": worst["status"],
                 "profiles": profiles}

@@ -123,7 +123,8 @@ class QueriesMixin:
                                      category=category, exclude=() if own is None else (own,))
         if explain:
             results = self._explained(results, query, method, dense=method, vector=vector,
-                                      exclude=() if own is None else (own,))
+                                      exclude=() if own is None else (own,),
+                                      allow=self._category_ids(category))
         return results
 
     def _lexical_query(self, query: Tree | int | str
@@ -185,7 +186,7 @@ class QueriesMixin:
                                 exclude=exclude, allow=allow,
                                 pool=max(hybrid.POOL, pool))
         return self._fused_results(fused, k, method, measure, index, vector, query, explain,
-                                   dense, exclude)
+                                   dense, exclude, allow)
 
     def _category_ids(self, category: str | None) -> np.ndarray | None:
         import numpy as np
@@ -200,21 +201,27 @@ class QueriesMixin:
     def _fused_results(self, fused: list, k: int, method: str, measure: Measure,
                        index: VectorIndex | None, vector: np.ndarray | None,
                        query: Tree | int | str, explain: bool, dense: str,
-                       exclude: tuple[int, ...] = ()) -> list[Result]:
+                       exclude: tuple[int, ...] = (), allow: np.ndarray | None = None
+                       ) -> list[Result]:
+        by_fusion = {f.task_id: (n, f.score) for n, f in enumerate(fused, start=1)}
         fused = order_fused(fused, k, measure, index, vector)
         rows = {t.id: (t.tree_id, t.category, t.source)
                 for t in self.store.get_task_summaries([f.task_id for f in fused])}
         results = fused_results(fused, rows, method, measure, index, vector)
         if explain:
             results = self._explained(results, query, method, dense=dense, vector=vector,
-                                      exclude=exclude)
+                                      exclude=exclude, allow=allow,
+                                      fusion=by_fusion if method == "hybrid" else None)
         return results
 
     def _explained(self, results: list[Result], query: Tree | int | str, method: str, *,
-                   dense: str, vector: np.ndarray | None, exclude: tuple[int, ...] = ()
-                   ) -> list[Result]:
-        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`);
-        ranks are among the stored tasks other than the query's own (``exclude``)."""
+                   dense: str, vector: np.ndarray | None, exclude: tuple[int, ...] = (),
+                   allow: np.ndarray | None = None,
+                   fusion: Mapping[int, tuple[int, float]] | None = None) -> list[Result]:
+        """The results with ``explain`` filled in (see :func:`taskkb.hybrid.explanation`).
+        Each signal's rank is among the tasks the query searched (``allow``: its category)
+        but the query's own (``exclude``); ``fusion`` gives each answer's rank and score by
+        the fused score (before a magnitude re-ranking)."""
         import dataclasses
 
         import numpy as np
@@ -227,14 +234,14 @@ class QueriesMixin:
             return results
         lexical, q, qtree = self._lexical_query(query)
         ids = [r.id for r in results]
-        lex_scores, lex_ranks = lexical.rank_of(q, ids, exclude=exclude)
+        lex_scores, lex_ranks = lexical.rank_of(q, ids, exclude=exclude, allow=allow)
         dense_part: dict[int, tuple[float, int]] = {}
         if vector is None and method != "lexical":
             vector, _ = self.query_vector(query, dense)
         if vector is not None and np.asarray(vector).any():
             index = self.sync_index(dense)
             everything = index.search(np.asarray(vector)[None, :], len(index),
-                                      exclude=exclude)[0]
+                                      exclude=exclude, allow=allow)[0]
             position = {int(i): n + 1 for n, i in enumerate(everything.ids.tolist())}
             for i, c in zip(everything.ids.tolist(), everything.cosine.tolist(), strict=True):
                 if i in ids:
@@ -252,8 +259,9 @@ class QueriesMixin:
                 c, rank = dense_part[r.id]
                 signals[dense] = {"score": round(float(angular_from_cosine(np.array(c))), 6),
                                   "cosine": round(c, 6), "rank": rank}
-            if method == "hybrid":
-                signals["hybrid"] = {"score": round(r.score, 6), "rank": r.rank}
+            if fusion is not None and r.id in fusion:
+                rank, score = fusion[r.id]
+                signals["hybrid"] = {"score": round(score, 6), "rank": rank}
             terms = [(forms.get(t, t), w) for t, w in lexical.shared_terms(q, r.id)]
             if isinstance(query, str):
                 words = set(surface_forms(query))
