@@ -32,14 +32,12 @@ if TYPE_CHECKING:
 
 
 
-from taskkb.kb.common import (  # noqa: F401
+from taskkb.kb.common import (
     COLLECT_EVERY,
     DEFAULT_BATCH,
     DEFAULT_SEARCH,
-    DENSE_FOR_HYBRID,
     MANIFEST_NAME,
     MAX_RESOLVE_ROUNDS,
-    RERANK_POOL,
     SEARCH_METHODS,
     IngestReport,
     Measure,

@@ -20,23 +20,6 @@ if TYPE_CHECKING:
 
 
 
-from taskkb.kb.common import (  # noqa: F401
-    COLLECT_EVERY,
-    DEFAULT_BATCH,
-    DEFAULT_SEARCH,
-    DENSE_FOR_HYBRID,
-    MANIFEST_NAME,
-    MAX_RESOLVE_ROUNDS,
-    RERANK_POOL,
-    SEARCH_METHODS,
-    IngestReport,
-    Measure,
-    Result,
-    _Pending,
-    subtree_ids,
-    unlink,
-    unresolved_ids,
-)
 
 
 @dataclass

@@ -15,21 +15,14 @@ if TYPE_CHECKING:
     from taskkb.index import VectorIndex
     from taskkb.lexical import LexicalIndex, QueryVector
 
-from taskkb.kb.common import (  # noqa: F401
-    COLLECT_EVERY,
-    DEFAULT_BATCH,
+from taskkb.kb.common import (
     DEFAULT_SEARCH,
     DENSE_FOR_HYBRID,
-    MANIFEST_NAME,
-    MAX_RESOLVE_ROUNDS,
     RERANK_POOL,
     SEARCH_METHODS,
-    IngestReport,
     Measure,
     Result,
-    _Pending,
     subtree_ids,
-    unlink,
     unresolved_ids,
 )
 
