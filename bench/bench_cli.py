@@ -127,9 +127,9 @@ STEPS: tuple[tuple[str, str, str], ...] = (
     ("KnowledgeBase.search_vector", "taskkb/kb.py", "search_vector"),
     ("  KnowledgeBase.sync_index", "taskkb/kb.py", "sync_index"),
     ("    VectorIndex.load (read + deserialise the index file)", "taskkb/index.py", "load"),
-    ("    Store.revision", "taskkb/store.py", "revision"),
+    ("    Store.revision", "taskkb/store/reads.py", "revision"),
     ("  VectorIndex.search", "taskkb/index.py", "search"),
-    ("  Store.get_tasks (result rows)", "taskkb/store.py", "get_tasks"),
+    ("  Store.get_tasks (result rows)", "taskkb/store/reads.py", "get_tasks"),
 )
 
 

@@ -221,7 +221,7 @@ def stage_of(filename: str, func: str) -> str | None:
     if ("/taskkb/methods/" in f or "/taskkb/encoders/" in f or f.endswith("taskkb/text.py")
             or "/scipy/" in f or "/numpy/" in f):
         return "embedding"
-    if "/sqlalchemy/" in f or f.endswith("taskkb/store.py") or "sqlite3" in f:
+    if "/sqlalchemy/" in f or "/taskkb/store/" in f or "sqlite3" in f:
         return "SQL"
     if f.endswith("taskkb/index.py") or "/faiss/" in f:
         return "index"
@@ -280,14 +280,14 @@ STEPS: tuple[tuple[str, str, str], ...] = (
      "prepare_trees"),
     ("  WordMethod.embed", "taskkb/methods/word.py", "embed"),
     ("KnowledgeBase._link_batch (sub-trees)", "taskkb/kb.py", "_link_batch"),
-    ("Transaction.add_tasks (dedup plan + INSERT)", "taskkb/store.py", "add_tasks"),
-    ("Transaction.prune_source(s)", "taskkb/store.py", "prune_source|prune_sources"),
-    ("Transaction.put_vectors", "taskkb/store.py", "put_vectors"),
-    ("Transaction.set_refs_many", "taskkb/store.py", "set_refs_many"),
+    ("Transaction.add_tasks (dedup plan + INSERT)", "taskkb/store/writes.py", "add_tasks"),
+    ("Transaction.prune_source(s)", "taskkb/store/writes.py", "prune_source|prune_sources"),
+    ("Transaction.put_vectors", "taskkb/store/writes.py", "put_vectors"),
+    ("Transaction.set_refs_many", "taskkb/store/writes.py", "set_refs_many"),
     ("KnowledgeBase._update_dependents", "taskkb/kb.py", "_update_dependents"),
-    ("Store.transaction (BEGIN IMMEDIATE ... COMMIT)", "taskkb/store.py", "transaction"),
+    ("Store.transaction (BEGIN IMMEDIATE ... COMMIT)", "taskkb/store/__init__.py", "transaction"),
     ("KnowledgeBase.sync_index (build + save)", "taskkb/kb.py", "sync_index"),
-    ("Store.unresolved_refs", "taskkb/store.py", "unresolved_refs"),
+    ("Store.unresolved_refs", "taskkb/store/reads.py", "unresolved_refs"),
 )
 
 

@@ -1,0 +1,127 @@
+"""The schema as the code sees it: SQLAlchemy Core tables, which the Alembic migrations
+create exactly (a test compares)."""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    Column,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Table,
+    Text,
+    UniqueConstraint,
+)
+
+SCHEMA_HEAD = "0001"
+"""The newest migration this code knows; an up-to-date store is opened without Alembic."""
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+metadata = MetaData(naming_convention=NAMING_CONVENTION)
+"""The schema as the code sees it; the migrations create exactly this (a test compares)."""
+
+meta = Table(
+    "meta",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=False),
+    Column("revision", BigInteger, nullable=False),
+    CheckConstraint("id = 1", name="single_row"),
+)
+
+models = Table(
+    "models",
+    metadata,
+    Column("id", Integer, primary_key=True),
+    Column("name", String(255), nullable=False),
+    Column("dim", Integer, nullable=False),
+    Column("checksum", String(128), nullable=False),
+    Column("created_at", DateTime(timezone=True), nullable=False),
+    UniqueConstraint("name", "dim", "checksum"),
+)
+
+tasks = Table(
+    "tasks",
+    metadata,
+    Column("id", Integer, primary_key=True),
+    Column("tree_id", String, nullable=False),
+    Column("source", String, nullable=False),
+    Column("category", String, nullable=True),
+    Column("tags", JSON, nullable=False),
+    Column("meta", JSON, nullable=False),
+    Column("canonical_json", Text, nullable=False),
+    Column("source_xml", Text, nullable=True),
+    Column("content_hash", String(64), nullable=False),
+    Column("from_stdin", Boolean, nullable=False),
+    Column("created_at", DateTime(timezone=True), nullable=False),
+    Column("updated_at", DateTime(timezone=True), nullable=False),
+    UniqueConstraint("content_hash"),
+    Index(None, "tree_id"),
+    Index(None, "category"),
+    Index(None, "source", "tree_id"),
+    sqlite_autoincrement=True,  # ids are index ids: never reuse one
+)
+
+task_sources = Table(
+    "task_sources",
+    metadata,
+    Column("source", String, primary_key=True),
+    Column("tree_id", String, primary_key=True),
+    Column("task_id", Integer, ForeignKey("tasks.id", ondelete="CASCADE"), nullable=False),
+    Index(None, "task_id"),
+)
+"""Where each task occurs: one row per (file, tree ID). A task is stored once however many
+files hold the same tree; it is updated in place, or deleted, only when no other file (and no
+read from standard input, ``tasks.from_stdin``) still holds its content."""
+
+embeddings = Table(
+    "embeddings",
+    metadata,
+    Column("id", Integer, primary_key=True),
+    Column("task_id", Integer, ForeignKey("tasks.id", ondelete="CASCADE"), nullable=False),
+    Column("method", String(32), nullable=False),
+    Column("model_id", Integer, ForeignKey("models.id"), nullable=False),
+    Column("dim", Integer, nullable=False),
+    Column("vector", LargeBinary, nullable=False),
+    Column("norm", Float, nullable=False),
+    Column("seq", BigInteger, nullable=False),
+    # (method, model, task) rather than (task, method, model): the same uniqueness, and the
+    # index also serves the keyset-paged scans of one (method, model) in task-id order.
+    UniqueConstraint("method", "model_id", "task_id"),
+    Index(None, "task_id"),
+    Index(None, "method", "model_id", "seq"),
+)
+
+subtree_refs = Table(
+    "subtree_refs",
+    metadata,
+    Column("task_id", Integer, ForeignKey("tasks.id", ondelete="CASCADE"), primary_key=True),
+    Column("ref_id", String, primary_key=True),
+    Column("resolved", Boolean, nullable=False),
+    Index(None, "ref_id"),
+)
+
+removals = Table(
+    "removals",
+    metadata,
+    Column("id", Integer, primary_key=True),
+    Column("task_id", Integer, nullable=False),
+    Column("seq", BigInteger, nullable=False),
+    Index(None, "seq"),
+)
+"""Task ids whose vectors were dropped (task removed, or its content replaced), by revision."""

@@ -1,0 +1,550 @@
+"""Writing: :class:`Transaction`, one all-or-nothing write (and how it plans a batch)."""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import TYPE_CHECKING, Any
+
+import sqlalchemy as sa
+from sqlalchemy import bindparam
+from sqlalchemy.engine import Connection
+
+from taskkb.store.reads import Reader
+from taskkb.store.records import (
+    STDIN_SOURCE,
+    AddOutcome,
+    EmbeddingRow,
+    ModelLike,
+    Status,
+    StoredModel,
+    TaskRecord,
+)
+from taskkb.store.schema import embeddings, models, removals, subtree_refs, task_sources, tasks
+from taskkb.store.sql import _chunks, _in, _insert_rows, _utcnow
+
+if TYPE_CHECKING:
+    import numpy as np
+
+
+Key = tuple[str, str]  # (source file, tree ID)
+
+
+@dataclass(eq=False)
+class _Slot:
+    """A task row as :meth:`Transaction.add_tasks` plans it (``id`` None: to be inserted).
+
+    ``occs`` are the (file, tree ID) keys holding its content, ``stdin`` whether a read from
+    standard input holds it too, ``source`` the primary source kept in ``tasks.source``.
+    """
+
+    id: int | None
+    hash: str
+    source: str
+    occs: set[Key]
+    stdin: bool
+    values: dict[str, Any] | None = None
+    dropped: bool = False
+    alias: _Slot | None = None
+    stdin_changed: bool = False
+
+    def orphan(self) -> bool:
+        """Nothing holds this content any more."""
+        return not self.occs and not self.stdin
+
+    def final(self) -> _Slot:
+        slot = self
+        while slot.alias is not None:
+            slot = slot.alias
+        return slot
+
+
+class Transaction(Reader):
+    """One all-or-nothing write, from :meth:`Store.transaction`.
+
+    Attributes:
+        seq: the revision this transaction commits as (stamped on the rows it writes).
+    """
+
+    def __init__(self, conn: Connection, seq: int) -> None:
+        super().__init__(conn)
+        self.seq = seq
+        self.dirty = False
+        self._model_dims: dict[int, int] = {}
+
+    def get_or_create_model(self, identity: ModelLike) -> StoredModel:
+        """The model's row, recorded now if it is new."""
+        found = self.find_model(identity)
+        if found is not None:
+            return found
+        row = {
+            "name": identity.name,
+            "dim": int(identity.dim),
+            "checksum": identity.checksum,
+            "created_at": _utcnow(),
+        }
+        new_id = self._conn.execute(models.insert().returning(models.c.id), row).scalar_one()
+        self.dirty = True
+        return StoredModel(int(new_id), row["name"], row["dim"], row["checksum"])
+
+    def add_tasks(self, batch: Sequence[TaskRecord]) -> list[AddOutcome]:
+        """Store a batch of trees, one outcome per record in order (see :class:`AddOutcome`).
+
+        Content already stored (by hash) is a ``duplicate``: the record's file is noted as one
+        more place holding that task. A record whose (file, tree ID) held other content moves
+        that key to the new content: the old task is updated in place (same id; its vectors
+        and sub-tree references dropped, for the caller to write anew) when nothing else
+        holds it, deleted when the new content is already stored, and kept untouched when
+        another file (or standard input) still holds it. Records of source ``"-"`` are never
+        matched by source. Later records of the batch see the earlier ones.
+        """
+        if not batch:
+            return []
+        now = _utcnow()
+        by_hash, key_owner = self._load_slots(batch)
+        initial = dict(key_owner)
+        new_slots: list[_Slot] = []
+        updated: dict[int, _Slot] = {}  # db id -> slot, in order of last change
+        plan: list[tuple[Status, _Slot, _Slot | None]] = []
+
+        def rehash(slot: _Slot, new_hash: str) -> None:
+            if by_hash.get(slot.hash) is slot:
+                del by_hash[slot.hash]
+            slot.hash = new_hash
+            by_hash[new_hash] = slot
+
+        def attach(slot: _Slot, key: Key | None) -> None:
+            if key is None:
+                if not slot.stdin:
+                    slot.stdin = slot.stdin_changed = True
+            else:
+                slot.occs.add(key)
+                key_owner[key] = slot
+
+        for rec in batch:
+            key = None if rec.source == STDIN_SOURCE else (rec.source, rec.tree_id)
+            dup = by_hash.get(rec.content_hash)
+            old = key_owner.get(key) if key is not None else None
+            if old is not None and old is dup:  # unchanged
+                plan.append(("duplicate", dup, None))
+                continue
+            replaced = None
+            if old is not None:
+                assert key is not None
+                old.occs.discard(key)
+                del key_owner[key]
+                if old.orphan():
+                    if dup is None:  # the key's content changed and nothing else holds it
+                        rehash(old, rec.content_hash)
+                        old.source = rec.source
+                        old.values = self._row(rec, now, created=old.id is None)
+                        attach(old, key)
+                        if old.id is not None:
+                            updated.pop(old.id, None)
+                            updated[old.id] = old
+                        plan.append(("updated" if old.id is not None else "stored", old, None))
+                        continue
+                    old.dropped, old.alias = True, dup  # its new content is stored already
+                    if by_hash.get(old.hash) is old:
+                        del by_hash[old.hash]
+                    if old.id is not None:
+                        updated.pop(old.id, None)
+                    replaced = old
+            if dup is not None:
+                attach(dup, key)
+                plan.append(("duplicate", dup, replaced))
+            else:
+                slot = _Slot(None, rec.content_hash, rec.source, set(), False)
+                slot.values = self._row(rec, now, created=True)
+                by_hash[slot.hash] = slot
+                new_slots.append(slot)
+                attach(slot, key)
+                plan.append(("stored", slot, replaced))
+
+        self._apply(initial, key_owner, new_slots, updated, plan)
+        out: list[AddOutcome] = []
+        for status, slot, replaced in plan:
+            final = slot.final()
+            assert final.id is not None
+            out.append(AddOutcome(status, final.id, replaced.id if replaced else None))
+        return out
+
+    @staticmethod
+    def _row(rec: TaskRecord, now: datetime, *, created: bool) -> dict[str, Any]:
+        row: dict[str, Any] = {
+            "tree_id": rec.tree_id,
+            "source": rec.source,
+            "category": rec.category,
+            "tags": list(rec.tags),
+            "meta": dict(rec.meta),
+            "canonical_json": rec.canonical_json,
+            "source_xml": rec.source_xml,
+            "content_hash": rec.content_hash,
+            "updated_at": now,
+        }
+        if created:
+            row["created_at"] = now
+            row["from_stdin"] = False  # set from the slot just before the insert
+        return row
+
+    def _load_slots(
+        self, batch: Sequence[TaskRecord]
+    ) -> tuple[dict[str, _Slot], dict[Key, _Slot]]:
+        """Slots of the stored tasks the batch can meet: by content hash and by key."""
+        t, o = tasks.c, task_sources.c
+        keys = {(r.source, r.tree_id) for r in batch if r.source != STDIN_SOURCE}
+        owner_of: dict[Key, int] = {}
+        for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys))):
+            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
+            owner_of.update(
+                ((r.source, r.tree_id), r.task_id)
+                for r in self._conn.execute(q)
+                if (r.source, r.tree_id) in keys
+            )
+        rows: dict[int, Any] = {}
+        cols = (t.id, t.content_hash, t.source, t.from_stdin)
+        for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch))):
+            rows.update((r.id, r) for r in self._conn.execute(
+                sa.select(*cols).where(_in(self._conn, t.content_hash, chunk))
+            ))
+        for chunk in _chunks(sorted(set(owner_of.values()) - set(rows))):
+            rows.update((r.id, r) for r in self._conn.execute(
+                sa.select(*cols).where(_in(self._conn, t.id, chunk))
+            ))
+        slots = {
+            i: _Slot(i, r.content_hash, r.source, set(), bool(r.from_stdin))
+            for i, r in rows.items()
+        }
+        for chunk in _chunks(sorted(slots)):
+            q = sa.select(o.task_id, o.source, o.tree_id).where(_in(self._conn, o.task_id, chunk))
+            for r in self._conn.execute(q):
+                slots[r.task_id].occs.add((r.source, r.tree_id))
+        by_hash = {slot.hash: slot for slot in slots.values()}
+        return by_hash, {k: slots[i] for k, i in owner_of.items()}
+
+    def _apply(
+        self,
+        initial: dict[Key, _Slot],
+        key_owner: dict[Key, _Slot],
+        new_slots: list[_Slot],
+        updated: dict[int, _Slot],
+        plan: list[tuple[Status, _Slot, _Slot | None]],
+    ) -> None:
+        """Write the plan. Order matters for the unique content hash: deletions, then
+        updates, then inserts; keys are moved off a task before it is deleted."""
+        t, o = tasks.c, task_sources.c
+        moved = [k for k, slot in key_owner.items() if initial.get(k) is not slot]
+        stale = [k for k in moved if k in initial]
+        if stale:
+            self._conn.execute(
+                sa.delete(task_sources).where(
+                    o.source == bindparam("b_s"), o.tree_id == bindparam("b_t")
+                ),
+                [{"b_s": src, "b_t": tid} for src, tid in stale],
+            )
+        dropped = [r.id for _, _, r in plan if r is not None and r.id is not None]
+        if dropped:
+            self.remove_tasks(dropped)
+        live = [slot for slot in new_slots if not slot.dropped]
+        for slot in [*live, *updated.values()]:  # name a source that holds the content now
+            assert slot.values is not None
+            holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
+            if slot.values["source"] not in holders:
+                slot.values["source"] = slot.source = min(holders)
+        if updated:
+            self._update_in_place(updated)
+        for slot in live:
+            assert slot.values is not None
+            slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
+        if live:
+            # A plain executemany, then the ids by content hash (unique): much faster than
+            # INSERT ... RETURNING in parameter order, which SQLite runs one row at a time.
+            _insert_rows(self._conn, tasks, [slot.values or {} for slot in live])
+            new_ids: dict[str, int] = {}
+            for chunk in _chunks([slot.hash for slot in live]):
+                q = sa.select(t.content_hash, t.id).where(_in(self._conn, t.content_hash, chunk))
+                new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
+            for slot in live:
+                slot.id = new_ids[slot.hash]
+        if moved:
+            _insert_rows(
+                self._conn,
+                task_sources,
+                [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id} for k in moved],
+            )
+        live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
+        stdin_ids = [slot.id for slot in live_slots.values() if slot.stdin_changed]
+        for chunk in _chunks(stdin_ids):
+            self._conn.execute(
+                sa.update(tasks).where(_in(self._conn, t.id, chunk)).values(from_stdin=True))
+        # A task that lost the key of its primary source names another holder instead.
+        losers = {
+            id(slot): slot
+            for k, slot in initial.items()
+            if key_owner.get(k) is not slot and not slot.dropped and slot.id not in updated
+        }
+        self._set_primary(list(losers.values()))
+        if stale or moved or dropped or updated or live or stdin_ids:
+            self.dirty = True
+
+    def _update_in_place(self, updated: dict[int, _Slot]) -> None:
+        """New content for existing rows; their vectors and references go."""
+        t = tasks.c
+        ids = list(updated)
+        # Park the rows' hashes first: one batch may move a hash from one row to another.
+        self._conn.execute(
+            sa.update(tasks).where(t.id == bindparam("b_id")).values(
+                content_hash=bindparam("b_park")
+            ),
+            [{"b_id": i, "b_park": f"~{i}"} for i in ids],
+        )
+        cols = [c for c in updated[ids[0]].values or {} if c not in ("created_at", "from_stdin")]
+        upd = sa.update(tasks).where(t.id == bindparam("b_id"))
+        self._conn.execute(
+            upd.values({c: bindparam(f"b_{c}") for c in cols}),
+            [{"b_id": i, **{f"b_{c}": (updated[i].values or {})[c] for c in cols}} for i in ids],
+        )
+        for chunk in _chunks(ids):
+            self._conn.execute(
+                sa.delete(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk)))
+            self._conn.execute(
+                sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
+        self._log_removals(ids)
+
+    def _set_primary(self, slots: Sequence[_Slot]) -> None:
+        """Point ``tasks.source`` of each slot at a source that still holds it."""
+        changes = []
+        for slot in slots:
+            holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
+            if slot.source not in holders and holders:
+                slot.source = min(holders)
+                changes.append({"b_id": slot.id, "b_source": slot.source})
+        if changes:
+            self._conn.execute(
+                sa.update(tasks).where(tasks.c.id == bindparam("b_id")).values(
+                    source=bindparam("b_source")
+                ),
+                changes,
+            )
+            self.dirty = True
+
+    def replace_content(
+        self, task_id: int, canonical_json: str, content_hash: str
+    ) -> AddOutcome:
+        """Give a stored task new content for every file holding it (e.g. its sub-trees were
+        resolved since): ``"updated"`` in place (same id; vectors and references dropped),
+        ``"duplicate"`` when nothing changed, or, when that content is stored already as
+        another task, ``"duplicate"`` of it with this one merged into it (``replaced``)."""
+        t = tasks.c
+        row = self._conn.execute(
+            sa.select(t.content_hash, t.from_stdin).where(t.id == task_id)
+        ).first()
+        if row is None:
+            raise ValueError(f"no task {task_id}")
+        if row.content_hash == content_hash:
+            return AddOutcome("duplicate", task_id)
+        other = self._conn.execute(
+            sa.select(t.id, t.from_stdin).where(t.content_hash == content_hash)
+        ).first()
+        if other is not None:
+            self._conn.execute(
+                sa.update(task_sources)
+                .where(task_sources.c.task_id == task_id)
+                .values(task_id=other.id)
+            )
+            if row.from_stdin and not other.from_stdin:
+                self._conn.execute(
+                    sa.update(tasks).where(t.id == other.id).values(from_stdin=True)
+                )
+            self.remove_tasks([task_id])
+            return AddOutcome("duplicate", int(other.id), task_id)
+        self._conn.execute(
+            sa.update(tasks)
+            .where(t.id == task_id)
+            .values(canonical_json=canonical_json, content_hash=content_hash,
+                    updated_at=_utcnow())
+        )
+        self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id == task_id))
+        self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id == task_id))
+        self._log_removals([task_id])
+        self.dirty = True
+        return AddOutcome("updated", task_id)
+
+    def _log_removals(self, task_ids: Sequence[int]) -> None:
+        if task_ids:
+            self._conn.execute(
+                sa.insert(removals), [{"task_id": int(i), "seq": self.seq} for i in task_ids]
+            )
+
+    def remove_tasks(self, task_ids: Sequence[int]) -> list[int]:
+        """Delete tasks (their vectors, references and file keys go with them); returns the
+        ids that were there."""
+        gone: list[int] = []
+        unique = list(dict.fromkeys(int(i) for i in task_ids))
+        for chunk in _chunks(unique):
+            q = sa.delete(tasks).where(_in(self._conn, tasks.c.id, chunk)).returning(tasks.c.id)
+            gone.extend(int(i) for i in self._conn.execute(q).scalars())
+        if gone:
+            self._log_removals(gone)
+            self.dirty = True
+        return sorted(gone)
+
+    def remove_task(self, task_id: int) -> bool:
+        """Delete one task; False when there was none."""
+        return bool(self.remove_tasks([task_id]))
+
+    def prune_source(self, source: str, keep: Collection[str] = ()) -> list[int]:
+        """Forget the trees of a file whose IDs are not in ``keep`` (trees that left the file
+        since it was last read; ``keep=()``: the file is gone). Tasks that nothing else holds
+        are deleted; returns their ids."""
+        if source == STDIN_SOURCE:
+            raise ValueError("trees from standard input have no file to prune by")
+        return self.prune_sources({source: keep})
+
+    def prune_sources(self, keep: Mapping[str, Collection[str]]) -> list[int]:
+        """:meth:`prune_source` for many files at once (one query per chunk of files)."""
+        if STDIN_SOURCE in keep:
+            raise ValueError("trees from standard input have no file to prune by")
+        o = task_sources.c
+        wanted = {source: set(ids) for source, ids in keep.items()}
+        stale: list[tuple[str, str, int]] = []
+        for chunk in _chunks(list(wanted)):
+            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
+            stale.extend(
+                (r.source, r.tree_id, r.task_id)
+                for r in self._conn.execute(q)
+                if r.tree_id not in wanted[r.source]
+            )
+        if not stale:
+            return []
+        return self._forget(stale)
+
+    def _forget(self, stale: Sequence[tuple[str, str, int]]) -> list[int]:
+        """Drop (source, tree ID) holdings; delete the tasks nothing holds any more."""
+        o, t = task_sources.c, tasks.c
+        self._conn.execute(
+            sa.delete(task_sources).where(
+                o.source == bindparam("b_s"), o.tree_id == bindparam("b_t")
+            ),
+            [{"b_s": source, "b_t": tree_id} for source, tree_id, _ in stale],
+        )
+        self.dirty = True
+        ids = sorted({task_id for _, _, task_id in stale})
+        held: dict[int, set[str]] = {i: set() for i in ids}
+        primary: dict[int, tuple[str, bool]] = {}
+        for chunk in _chunks(ids):
+            for r in self._conn.execute(
+                sa.select(o.task_id, o.source).where(_in(self._conn, o.task_id, chunk))
+            ):
+                held[r.task_id].add(r.source)
+            for r in self._conn.execute(
+                sa.select(t.id, t.source, t.from_stdin).where(_in(self._conn, t.id, chunk))
+            ):
+                primary[r.id] = (r.source, bool(r.from_stdin))
+        orphans = [i for i in ids if not held[i] and not primary[i][1]]
+        slots = [
+            _Slot(i, "", primary[i][0], {(src, "") for src in held[i]}, primary[i][1])
+            for i in ids
+            if i not in orphans
+        ]
+        self._set_primary(slots)
+        return self.remove_tasks(orphans)
+
+    def put_vectors(
+        self, method: str, model_id: int, task_ids: Sequence[int], vectors: np.ndarray
+    ) -> int:
+        """Store one (method, model)'s vectors for some tasks, replacing theirs; returns n.
+
+        ``vectors`` is ``(n, d)``; stored as float32 little-endian bytes with their norm.
+        """
+        import numpy as np
+
+        x = np.asarray(vectors)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[0] != len(task_ids):
+            raise ValueError(f"{len(task_ids)} task ids for vectors of shape {x.shape}")
+        if not len(task_ids):
+            return 0
+        x = np.ascontiguousarray(x, dtype="<f4")
+        if not np.isfinite(x).all():
+            raise ValueError("vectors must be finite")
+        dim = int(x.shape[1])
+        model_dim = self._model_dim(model_id)
+        if model_dim is not None and model_dim != dim:
+            raise ValueError(f"vectors of dim {dim} for model {model_id} of dim {model_dim}")
+        ids = [int(i) for i in task_ids]
+        last = {tid: row for row, tid in enumerate(ids)}  # one row per task: the last wins
+        order = list(last)
+        norms = np.linalg.norm(x.astype(np.float64), axis=1)
+        e = embeddings.c
+        for chunk in _chunks(order):
+            self._conn.execute(
+                sa.delete(embeddings).where(
+                    e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
+                )
+            )
+        rows = [
+            {
+                "task_id": tid,
+                "method": method,
+                "model_id": model_id,
+                "dim": dim,
+                "vector": x[last[tid]].tobytes(),
+                "norm": float(norms[last[tid]]),
+                "seq": self.seq,
+            }
+            for tid in order
+        ]
+        _insert_rows(self._conn, embeddings, rows)
+        self.dirty = True
+        return len(rows)
+
+    def put_embeddings(self, rows: Iterable[EmbeddingRow]) -> int:
+        """Store vectors row by row (grouped into one bulk write per method and model)."""
+        import numpy as np
+
+        groups: dict[tuple[str, int], list[EmbeddingRow]] = {}
+        for row in rows:
+            groups.setdefault((row.method, row.model_id), []).append(row)
+        n = 0
+        for (method, model_id), group in groups.items():
+            dims = {np.asarray(r.vector).shape for r in group}
+            if len(dims) != 1:
+                raise ValueError(f"vectors of several shapes for {method}/{model_id}: {dims}")
+            matrix = np.stack([np.asarray(r.vector, dtype=np.float32) for r in group])
+            n += self.put_vectors(method, model_id, [r.task_id for r in group], matrix)
+        return n
+
+    def _model_dim(self, model_id: int) -> int | None:
+        if model_id not in self._model_dims:
+            dim = self._conn.execute(
+                sa.select(models.c.dim).where(models.c.id == model_id)
+            ).scalar_one_or_none()
+            if dim is None:
+                return None  # unknown: the foreign key refuses the rows
+            self._model_dims[model_id] = int(dim)
+        return self._model_dims[model_id]
+
+    def set_refs(self, task_id: int, refs: Mapping[str, bool] | Iterable[str]) -> None:
+        """Replace the sub-tree IDs a task refers to (``{ref_id: resolved}``; a plain
+        iterable of IDs means all unresolved)."""
+        self.set_refs_many({task_id: refs})
+
+    def set_refs_many(self, refs: Mapping[int, Mapping[str, bool] | Iterable[str]]) -> None:
+        """:meth:`set_refs` for many tasks in one bulk write."""
+        if not refs:
+            return
+        ids = [int(i) for i in refs]
+        for chunk in _chunks(ids):
+            self._conn.execute(
+                sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
+        rows = []
+        for task_id, given in refs.items():
+            pairs = given.items() if isinstance(given, Mapping) else ((r, False) for r in given)
+            for ref_id, resolved in dict(pairs).items():
+                rows.append({"task_id": int(task_id), "ref_id": ref_id, "resolved": bool(resolved)})
+        if rows:
+            self._conn.execute(sa.insert(subtree_refs), rows)
+        self.dirty = True
