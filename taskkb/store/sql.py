@@ -97,8 +97,6 @@ def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any
     thousand-row batches of an ingest; elsewhere it is SQLAlchemy's own executemany."""
     if not rows:
         return
-    if conn.dialect.name == "postgresql" and _copy_rows(conn, table, rows):
-        return
     if conn.dialect.name != "sqlite":
         conn.execute(sa.insert(table), list(rows))
         return
@@ -116,42 +114,3 @@ def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any
         params.append(tuple(values))
     sql = f"INSERT INTO {table.name} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})"
     conn.exec_driver_sql(sql, params)
-
-
-def _copy_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> bool:
-    """A bulk INSERT on PostgreSQL by ``COPY ... FROM STDIN`` through psycopg (binary
-    format, the columns' types given): the rows stream in one statement instead of many
-    parameterised INSERTs. False when the driver is not psycopg 3 (the caller inserts
-    them its own way)."""
-    driver = conn.connection.driver_connection
-    if not hasattr(driver, "cursor") or not hasattr(getattr(driver, "pgconn", None), "status"):
-        return False
-    cols = list(rows[0])
-    types = [_PG_COPY_TYPE.get(type(table.c[c].type)) for c in cols]
-    if any(t is None for t in types):
-        return False
-    import psycopg
-
-    names = ", ".join(f'"{c}"' for c in cols)
-    sql = f'COPY "{table.name}" ({names}) FROM STDIN (FORMAT BINARY)'
-    try:
-        with driver.cursor() as cur, cur.copy(sql) as copy:
-            copy.set_types(types)  # psycopg's json dumper serialises the JSON columns' values
-            for row in rows:
-                copy.write_row([row[c] for c in cols])
-    except psycopg.Error as exc:  # as SQLAlchemy would have raised it (IntegrityError, ...)
-        raise sa.exc.DBAPIError.instance(sql, None, exc, psycopg.Error) from exc
-    return True
-
-
-_PG_COPY_TYPE: dict[type, str] = {
-    sa.Integer: "int4",
-    sa.BigInteger: "int8",
-    sa.String: "text",
-    sa.Text: "text",
-    sa.Float: "float8",
-    sa.Boolean: "bool",
-    sa.LargeBinary: "bytea",
-    sa.DateTime: "timestamptz",
-    JSON: "json",
-}
