@@ -361,7 +361,7 @@ def list_tasks(ctx: click.Context, category: str | None, limit: int | None,
     Example:
       taskkb list --category cooking --limit 20
     """
-    tasks = _kb(ctx).store.find_tasks(category=category, limit=limit)
+    tasks = _kb(ctx).store.find_summaries(category=category, limit=limit)
     if as_json:
         click.echo(json.dumps([{"id": t.id, "tree": t.tree_id, "category": t.category,
                                 "tags": list(t.tags), "source": t.source} for t in tasks]))

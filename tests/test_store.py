@@ -733,3 +733,25 @@ def test_bulk_insert_memo_keeps_values_of_equal_hash_apart() -> None:
     with pytest.raises(TypeError):  # unhashable inside: handed on (json refuses a set)
         convert({"s": {1, 2}})
     assert len(calls) == 1
+
+
+def test_light_reads_agree_with_the_full_rows(store: Store) -> None:
+    """The light forms (summaries, ids) give exactly the fields of the full rows, by
+    category and limit, on SQLite and PostgreSQL."""
+    records = [record("a.xml", f"T{i}", f"A{i}", category="welding" if i % 2 else "cooking",
+                      tags=[f"t{i}", "x"]) for i in range(9)]
+    store.add_tasks(records)
+    for category in (None, "welding", "cooking", "none"):
+        for limit in (None, 3):
+            full = store.find_tasks(category=category, limit=limit)
+            light = store.find_summaries(category=category, limit=limit)
+            assert [(t.id, t.tree_id, t.category, t.source, t.tags) for t in full] == \
+                [(t.id, t.tree_id, t.category, t.source, t.tags) for t in light]
+        assert store.task_ids(category=category) == [
+            t.id for t in store.find_tasks(category=category)]
+    ids = [t.id for t in store.find_tasks()]
+    picked = [ids[4], ids[0], 99_999, ids[4]]
+    summaries = store.get_task_summaries(picked)
+    assert [s.id for s in summaries] == [ids[4], ids[0]]  # asked order, unknown left out
+    assert [(s.tree_id, s.tags) for s in summaries] == [
+        (t.tree_id, t.tags) for t in store.get_tasks([ids[4], ids[0]])]

@@ -186,7 +186,7 @@ class QueriesMixin:
 
         if category is None:
             return None
-        allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+        allow = np.array(self.store.task_ids(category=category), np.int64)
         if len(allow) == 0:
             raise TaskKBError(f"no task has category {category!r}")
         return allow
@@ -294,7 +294,7 @@ class QueriesMixin:
                               f"ingest --method {method} ...' on its files")
         allow = None
         if category is not None:
-            allow = np.array([t.id for t in self.store.find_tasks(category=category)], np.int64)
+            allow = np.array(self.store.task_ids(category=category), np.int64)
             if len(allow) == 0:
                 raise TaskKBError(f"no task has category {category!r}")
         ranked = rank_hits(index, np.asarray(vector), k, measure, exclude=exclude, allow=allow)

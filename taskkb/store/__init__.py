@@ -268,6 +268,8 @@ class Store:
     get_task = _read(Reader.get_task)
     get_tasks = _read(Reader.get_tasks)
     get_task_summaries = _read(Reader.get_task_summaries)
+    find_summaries = _read(Reader.find_summaries)
+    task_ids = _read(Reader.task_ids)
     find_tasks = _read(Reader.find_tasks)
     tasks_by_tree_id = _read(Reader.tasks_by_tree_id)
     ids_by_content_hash = _read(Reader.ids_by_content_hash)

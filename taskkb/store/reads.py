@@ -48,6 +48,14 @@ _TASK_COLUMNS = (
 )
 
 
+_SUMMARY_COLUMNS = (tasks.c.id, tasks.c.tree_id, tasks.c.category, tasks.c.source,
+                    tasks.c.tags)
+
+
+def _summary(row: Any) -> TaskSummary:
+    return TaskSummary(row[0], row[1], row[2], row[3], tuple(row[4] or ()))
+
+
 def _task(row: Any) -> StoredTask:
     return StoredTask(
         id=row.id,
@@ -114,11 +122,20 @@ class Reader:
         found: dict[int, TaskSummary] = {}
         unique = list(dict.fromkeys(int(i) for i in task_ids))
         for chunk in _chunks(unique):
-            q = sa.select(t.id, t.tree_id, t.category, t.source).where(
-                _in(self._conn, t.id, chunk))
-            found.update((r[0], TaskSummary(r[0], r[1], r[2], r[3]))
-                         for r in self._conn.execute(q))
+            q = sa.select(*_SUMMARY_COLUMNS).where(_in(self._conn, t.id, chunk))
+            found.update((r[0], _summary(r)) for r in self._conn.execute(q))
         return [found[i] for i in unique if i in found]
+
+    def find_summaries(self, *, category: str | None = None, limit: int | None = None
+                       ) -> list[TaskSummary]:
+        """The light form of :meth:`find_tasks` by category, by id (what ``taskkb list``
+        prints)."""
+        q = sa.select(*_SUMMARY_COLUMNS).order_by(tasks.c.id)
+        if category is not None:
+            q = q.where(tasks.c.category == category)
+        if limit is not None:
+            q = q.limit(limit)
+        return [_summary(r) for r in self._conn.execute(q)]
 
     def find_tasks(
         self,
@@ -167,9 +184,12 @@ class Reader:
         ).scalar_one_or_none()
         return [STDIN_SOURCE, *files] if stdin else files
 
-    def task_ids(self) -> list[int]:
-        """Every task id, ascending."""
-        return list(self._conn.execute(sa.select(tasks.c.id).order_by(tasks.c.id)).scalars())
+    def task_ids(self, *, category: str | None = None) -> list[int]:
+        """Every task id (of a category), ascending."""
+        q = sa.select(tasks.c.id).order_by(tasks.c.id)
+        if category is not None:
+            q = q.where(tasks.c.category == category)
+        return list(self._conn.execute(q).scalars())
 
     def models(self) -> list[StoredModel]:
         """Every model that was recorded, by id."""

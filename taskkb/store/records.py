@@ -99,12 +99,14 @@ class AddOutcome:
 
 @dataclass(frozen=True, slots=True)
 class TaskSummary:
-    """The light form of a stored task: what a search result shows."""
+    """The light form of a stored task: what a result or a listing shows (no tree, no
+    source text)."""
 
     id: int
     tree_id: str
     category: str | None
     source: str
+    tags: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
