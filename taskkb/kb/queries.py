@@ -292,11 +292,7 @@ class QueriesMixin:
                                   "first")
             raise TaskKBError(f"no stored task has a {method!r} vector yet: run 'taskkb "
                               f"ingest --method {method} ...' on its files")
-        allow = None
-        if category is not None:
-            allow = np.array(self.store.task_ids(category=category), np.int64)
-            if len(allow) == 0:
-                raise TaskKBError(f"no task has category {category!r}")
+        allow = self._category_ids(category)
         ranked = rank_hits(index, np.asarray(vector), k, measure, exclude=exclude, allow=allow)
         tasks = {t.id: t for t in self.store.get_task_summaries([r[0] for r in ranked])}
         results = []
