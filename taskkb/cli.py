@@ -575,6 +575,12 @@ def index_check(ctx: click.Context, method: str, as_json: bool) -> None:
         click.echo(json.dumps(report))
     else:
         for key, value in report.items():
+            if key == "profiles":  # the lexical index: one line per profile
+                for profile, one in value.items():
+                    click.echo(f"{'  ' + profile:<17} {one['status']}: "
+                               f"{one['tasks_in_index']} tasks at revision "
+                               f"{one['revision_index']}, {one['path']}")
+                continue
             click.echo(f"{key:<17} {value}")
     if report["status"] != "ok":
         ctx.exit(1)
