@@ -274,11 +274,14 @@ class VectorIndex:
 _MAGIC = b"TASKKB-INDEX-1\n"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def _atomic_write(path: Path, data: bytes | Iterable[bytes | memoryview]) -> None:
+    """Write ``data`` (or its parts, one after another: no joined copy) to ``path``
+    atomically: a temporary file beside it, fsync, rename."""
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            for part in ([data] if isinstance(data, bytes | bytearray) else data):
+                fh.write(part)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)

@@ -188,39 +188,46 @@ class LexicalIndex:
                             for t, c in zip(vocab, known, strict=True)], dtype=np.int64)
         all_vocab = list(heapq.merge(self.vocab, fresh))  # both sorted, no term in both
         # Postings: old ones (kept rows, remapped: still sorted), new ones (sorted), merged.
-        lengths = np.diff(counts.indptr)
-        new_cols = mapping[counts.indices] if counts.nnz else np.zeros(0, np.int64)
-        new_rows = np.repeat(new_row, lengths)
-        new_count = np.asarray(counts.data, dtype=np.float32)
         unmoved = bool(keep.all()) and bool(np.array_equal(old_row, np.arange(n_old)))
-        if unmoved and 4 * len(new_cols) < len(self.rows):
-            # A small write that moves no stored row (new ids after the old ones, or
-            # replaced rows in place): insert the new postings where they belong.
-            rows, all_counts, cols = self._inserted(old_col, new_cols, new_rows, new_count,
-                                                    len(all_vocab))
+        if n_old == 0:
+            # A build: scipy turns the rows into columns (rows stay sorted within each)
+            # without the int64 keys of a merge, at a fraction of the memory.
+            rows, all_counts, df = _by_column(counts, mapping, order, len(all_vocab))
         else:
-            old_cols = np.repeat(old_col, np.diff(self.indptr))
-            old_rows = old_row[self.rows]
-            alive = old_rows >= 0
-            width = max(len(row_ids), 1)
-            old_key = old_cols[alive] * width + old_rows[alive]
-            old_count = np.asarray(self.counts, dtype=np.float32)[alive]
-            new_key = new_cols * width + new_rows
-            by_key = np.argsort(new_key, kind="stable")
-            new_key, new_count = new_key[by_key], new_count[by_key]
-            where = np.searchsorted(old_key, new_key)
-            keys = np.insert(old_key, where, new_key)
-            all_counts = np.insert(old_count, where, new_count)
-            cols, rows = keys // width, keys % width
+            lengths = np.diff(counts.indptr)
+            new_cols = mapping[counts.indices] if counts.nnz else np.zeros(0, np.int64)
+            new_rows = np.repeat(new_row, lengths)
+            new_count = np.asarray(counts.data, dtype=np.float32)
+            if unmoved and 4 * len(new_cols) < len(self.rows):
+                # A small write that moves no stored row (new ids after the old ones):
+                # insert the new postings where they belong.
+                rows, all_counts, df = self._inserted(old_col, new_cols, new_rows, new_count,
+                                                      len(all_vocab))
+            else:
+                old_cols = np.repeat(old_col, np.diff(self.indptr))
+                old_rows = old_row[self.rows]
+                alive = old_rows >= 0
+                width = max(len(row_ids), 1)
+                old_key = old_cols[alive] * width + old_rows[alive]
+                old_count = np.asarray(self.counts, dtype=np.float32)[alive]
+                del old_cols, old_rows, alive
+                new_key = new_cols * width + new_rows
+                by_key = np.argsort(new_key, kind="stable")
+                new_key, new_count = new_key[by_key], new_count[by_key]
+                where = np.searchsorted(old_key, new_key)
+                keys = np.insert(old_key, where, new_key)
+                all_counts = np.insert(old_count, where, new_count)
+                del old_key, old_count
+                df = np.bincount(keys // width, minlength=len(all_vocab))
+                rows = (keys % width).astype(np.int32)
+                del keys
         # Terms no task has any more are dropped, so the vocabulary does not only grow.
-        df = np.bincount(cols, minlength=len(all_vocab))
         used = df > 0
         if not bool(used.all()):
-            cols = (np.cumsum(used) - 1)[cols]
             all_vocab = [t for t, u in zip(all_vocab, used.tolist(), strict=True) if u]
             df = df[used]
         indptr = np.concatenate([[0], np.cumsum(df)]).astype(np.int64)
-        weights, idf = tfidf_weights(rows, cols, all_counts, df, len(row_ids))
+        weights, idf = tfidf_weights(rows, all_counts, df, len(row_ids))
         return LexicalIndex(row_ids, all_vocab, indptr, rows.astype(np.int32),
                             all_counts.astype(np.float32), weights.astype(np.float32), idf,
                             self.revision if revision is None else revision)
@@ -229,7 +236,7 @@ class LexicalIndex:
                   new_count: np.ndarray, n_terms: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The stored postings with a few new ones inserted in (term, row) order, when no
-        stored row moved: ``(rows, counts, term of each posting)``."""
+        stored row moved: ``(rows, counts, postings per term)``."""
         order = np.lexsort((new_rows, new_cols))
         new_cols, new_rows, new_count = new_cols[order], new_rows[order], new_count[order]
         # Where each merged column's stored segment starts in the old arrays.
@@ -242,13 +249,13 @@ class LexicalIndex:
         for j in np.flatnonzero(is_old).tolist():
             lo, hi = int(starts[j]), int(self.indptr[segment[j] + 1])
             where[j] = lo + int(np.searchsorted(self.rows[lo:hi], new_rows[j]))
-        rows = np.insert(np.asarray(self.rows, dtype=np.int64), where, new_rows)
+        rows = np.insert(np.asarray(self.rows, dtype=np.int32), where,
+                         new_rows.astype(np.int32))
         counts = np.insert(np.asarray(self.counts, dtype=np.float32), where, new_count)
         df = np.zeros(n_terms, dtype=np.int64)
         df[old_col] = np.diff(self.indptr)
         df += np.bincount(new_cols, minlength=n_terms)
-        cols = np.repeat(np.arange(n_terms), df)
-        return rows, counts, cols
+        return rows, counts, df
 
     # -- reading -------------------------------------------------------------------------
 
@@ -396,14 +403,16 @@ class LexicalIndex:
         offsets = np.zeros(len(terms) + 1, dtype="<i8")
         offsets[1:] = np.cumsum(np.fromiter((len(t) for t in terms), dtype=np.int64,
                                             count=len(terms)))
-        arrays = [self.ids.astype("<i8"), self.indptr.astype("<i8"), self.idf.astype("<f8"),
-                  self.rows.astype("<i4"), self.counts.astype("<f4"),
-                  self.weights.astype("<f4"), offsets]
+        arrays = [np.asarray(a, dtype=t) for a, t in (
+            (self.ids, "<i8"), (self.indptr, "<i8"), (self.idf, "<f8"), (self.rows, "<i4"),
+            (self.counts, "<f4"), (self.weights, "<f4"), (offsets, "<i8"))]
         head = json.dumps({"manifest": asdict(self.manifest()), "vocab_bytes": len(vocab),
                            "lengths": [len(a) for a in arrays]}).encode()
         parts = [_MAGIC, np.array([len(head)], dtype="<i8").tobytes(), head, vocab]
-        parts += [a.tobytes() for a in arrays]
-        _atomic_write(path, b"".join(parts))
+        # The arrays are written as they are (views, not copies: little-endian already on
+        # the machines this runs on, else converted above).
+        _atomic_write(path, [*parts, *(memoryview(np.ascontiguousarray(a)).cast("B")
+                                       for a in arrays)])
 
     @classmethod
     def load(cls, path: Path) -> LexicalIndex:
@@ -465,6 +474,25 @@ class LexicalIndex:
                    weights, idf.astype(np.float64), manifest.revision)
 
 
+def _by_column(counts: Any, mapping: np.ndarray, order: np.ndarray, n_terms: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """New rows (scipy CSR, columns through ``mapping``, rows put in ``order``) as postings in
+    (term, row) order: ``(rows, counts, postings per term)``."""
+    from scipy import sparse
+
+    m = sparse.csr_matrix((np.asarray(counts.data, dtype=np.float32),
+                           mapping.astype(np.int32)[counts.indices], counts.indptr),
+                          shape=(counts.shape[0], n_terms))
+    if len(order) > 1 and not bool(np.all(order[1:] > order[:-1])):
+        m = m[order]
+    m.sum_duplicates()
+    by_column = m.tocsc()
+    del m
+    by_column.sort_indices()
+    return (by_column.indices.astype(np.int32, copy=False), by_column.data,
+            np.diff(by_column.indptr))
+
+
 def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mapping[str, float]]
                  ) -> tuple[Any, list[str]]:
     """Documents' term counts as the sum of their pieces' (see
@@ -497,23 +525,50 @@ def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mappin
     return counts, vocab
 
 
-def tfidf_weights(rows: np.ndarray, cols: np.ndarray, counts: np.ndarray, df: np.ndarray,
-                  n: int) -> tuple[np.ndarray, np.ndarray]:
+def stack_counts(parts: Sequence[tuple[Any, Sequence[str]]]) -> tuple[Any, list[str]]:
+    """Count matrices of consecutive row ranges, each with its own vocabulary, as one
+    matrix over the union of the vocabularies."""
+    from scipy import sparse
+
+    if len(parts) == 1:
+        return parts[0][0], list(parts[0][1])
+    vocab: list[str] = []
+    column: dict[str, int] = {}
+    blocks = []
+    for counts, terms in parts:
+        mapping = np.empty(len(terms), dtype=np.int64)
+        for j, term in enumerate(terms):
+            col = column.get(term)
+            if col is None:
+                col = column[term] = len(vocab)
+                vocab.append(term)
+            mapping[j] = col
+        blocks.append((counts, mapping))
+    rows = [sparse.csr_matrix((c.data, m[c.indices], c.indptr), shape=(c.shape[0], len(vocab)))
+            for c, m in blocks]
+    if not rows:
+        return sparse.csr_matrix((0, 0), dtype=np.float32), []
+    return sparse.vstack(rows, format="csr"), vocab
+
+
+def tfidf_weights(rows: np.ndarray, counts: np.ndarray, df: np.ndarray, n: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """The TF-IDF weight of each posting and the idf of each term, exactly as
     scikit-learn's ``TfidfTransformer(sublinear_tf=True, smooth_idf=True, norm="l2")``
     computes them (``tests/test_lexical.py`` checks it against scikit-learn): tf
     ``1 + ln(count)``, idf ``ln((1 + n) / (1 + df)) + 1``, each row scaled to unit norm.
     Written with numpy rather than called, because scikit-learn takes a second to import and
     re-fits by rebuilding the whole matrix: catching the index up after a small write would
-    cost more than the write."""
+    cost more than the write. The postings are in term order (``df[t]`` of them for term
+    ``t``), as the index stores them."""
     idf = np.log((1.0 + n) / (1.0 + df.astype(np.float64))) + 1.0
     w = np.log(np.asarray(counts, dtype=np.float32))
     w += 1.0
-    w *= idf.astype(np.float32)[cols]
+    w *= np.repeat(idf.astype(np.float32), df)
     norms = np.sqrt(np.bincount(rows, weights=np.square(w, dtype=np.float64), minlength=n))
     w /= np.where(norms > 0, norms, 1.0).astype(np.float32)[rows]
     return w, idf
 
 
 __all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "Vocabulary", "count_matrix",
-           "tfidf_weights"]
+           "stack_counts", "tfidf_weights"]

@@ -445,3 +445,22 @@ def test_explain_ranks_within_the_category_and_the_fused_score(kb: KnowledgeBase
     for r in mag:
         assert r.explain["signals"]["hybrid"]["score"] == pytest.approx(fused[r.id], abs=1e-6)
         assert r.score == pytest.approx(r.magnitude)
+
+
+def test_a_build_in_chunks_is_the_build_in_one(kb: KnowledgeBase, monkeypatch) -> None:
+    """The lexical indexes are built a chunk of tasks at a time (bounded memory): with
+    chunks of 4 tasks they are exactly what one chunk gives."""
+    import taskkb.kb.indexes as indexes
+
+    whole = {p: kb.rebuild_lexical() if p == "tree" else kb.sync_lexical(p)
+             for p in ("tree", "text")}
+    monkeypatch.setattr(indexes, "LEXICAL_CHUNK", 4)
+    kb.rebuild_lexical()
+    for profile, one in whole.items():
+        chunked = kb.sync_lexical(profile)
+        assert chunked.ids.tolist() == one.ids.tolist()
+        assert list(chunked.vocab) == list(one.vocab)
+        assert chunked.indptr.tolist() == one.indptr.tolist()
+        assert chunked.rows.tolist() == one.rows.tolist()
+        assert np.allclose(chunked.weights, one.weights, atol=1e-7)
+        assert np.array_equal(chunked.counts, one.counts)

@@ -33,6 +33,10 @@ class _LiveIndex:
 
 
 
+LEXICAL_CHUNK = 20_000
+"""Tasks analysed together when a lexical index is built or caught up."""
+
+
 class IndexesMixin:
     """The FAISS and lexical indexes of a :class:`~taskkb.kb.KnowledgeBase`."""
 
@@ -263,20 +267,33 @@ class IndexesMixin:
                         task_ids: Sequence[int] | None = None
                         ) -> tuple[np.ndarray, dict[str, tuple[Any, list[str]]]]:
         """The task ids (all, or ``task_ids`` still stored) and each profile's count matrix
-        and vocabulary; each task's row is read once, each distinct piece analysed once."""
+        and vocabulary; each task's row is read once, each distinct piece analysed once
+        per chunk of ``LEXICAL_CHUNK`` tasks (so that memory is bounded by a chunk's pieces
+        and the postings, however large the knowledge base)."""
         import numpy as np
 
         from taskkb.fields import TermTable
-        from taskkb.lexical import count_matrix
+        from taskkb.lexical import count_matrix, stack_counts
 
-        table = TermTable()
         ids: list[int] = []
-        units: list[list[int]] = []
-        for page in r.text_rows(task_ids):
+        parts: dict[str, list[tuple[Any, list[str]]]] = {p: [] for p in profiles}
+        table, units = TermTable(), []
+
+        def flush() -> None:
+            nonlocal table, units
+            if units:
+                for p in profiles:
+                    parts[p].append(count_matrix(units, table.terms(p)))
+            table, units = TermTable(), []
+
+        for page in r.text_rows(task_ids, batch=min(2_000, LEXICAL_CHUNK)):
             for task_id, tree_id, canonical, xml, is_main in page:
                 ids.append(task_id)
                 units.append(table.stored_units(tree_id, canonical, xml, is_main))
-        counts = {p: count_matrix(units, table.terms(p)) for p in profiles}
+            if len(units) >= LEXICAL_CHUNK:
+                flush()
+        flush()
+        counts = {p: stack_counts(parts[p]) for p in profiles}
         return np.array(ids, dtype=np.int64), counts
 
     def rebuild_lexical(self) -> LexicalIndex:
