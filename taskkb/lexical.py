@@ -1,16 +1,17 @@
 """The lexical index: TF-IDF over every text field of every stored task, derived from the store.
 
 Each task's weighted term counts (:mod:`taskkb.fields`) become one row. Weighting is
-scikit-learn's ``TfidfTransformer`` (sublinear tf ``1 + ln tf``, smooth idf
-``ln((1 + n) / (1 + df)) + 1``, rows l2-normalised), fitted on the whole knowledge base;
-the score of a task for a query is the cosine of the two TF-IDF vectors. Why TF-IDF rather
-than BM25 (bm25s), and how it scales, is in docs/methods.md.
+scikit-learn's ``TfidfTransformer`` definition (sublinear tf ``1 + ln tf``, smooth idf
+``ln((1 + n) / (1 + df)) + 1``, rows l2-normalised) over the whole knowledge base, computed
+here with numpy (:func:`tfidf_weights`; the tests check it against scikit-learn itself); the
+score of a task for a query is the cosine of the two TF-IDF vectors. Why TF-IDF rather than
+BM25 (bm25s), and how it scales, is in docs/methods.md.
 
-The index is derived data, like the FAISS index (:mod:`taskkb.index`): one file, written
-atomically, whose manifest names the store revision it reflects. It is stored by column
-(term -> postings), so a query touches only its own terms' postings; ``scipy`` and
-``scikit-learn`` are needed only to (re)build it, never to answer a query. The query side
-applies the same transform with numpy (a test checks it against scikit-learn's).
+The index is derived data, like the FAISS index (:mod:`taskkb.index`): one file per profile,
+written atomically, whose manifest names the store revision it reflects. It is stored by
+column (term -> postings, with counts and weights), so a query touches only its own terms'
+postings, and catching up merges new postings instead of rebuilding. Answering needs numpy
+only (the file is memory-mapped); ``scipy`` is used to build and merge.
 """
 
 from __future__ import annotations
