@@ -110,8 +110,11 @@ def test_index_check_lexical(tmp_path: Path) -> None:
     assert report["status"] == "ok" and report["tasks_in_index"] == report["tasks_in_db"] > 0
     path = Path(report["path"])
     assert path.is_file()
-    # behind after more files: exit 1; the next query catches it up
+    # an ingest catches an existing lexical index up itself
     ok(db, "ingest", str(CORPUS / "train" / "cooking"))
+    assert taskkb(db, "index", "check", "--method", "lexical").returncode == 0
+    # a removal does not: behind, exit 1; the next query catches it up
+    ok(db, "remove", str(report["tasks_in_db"]))
     behind = taskkb(db, "index", "check", "--method", "lexical", "--json")
     assert behind.returncode == 1 and json.loads(behind.stdout)["status"] != "ok"
     ok(db, "similar", "--text", "slice the salmon", "--method", "hybrid")

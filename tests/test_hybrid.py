@@ -464,3 +464,19 @@ def test_a_build_in_chunks_is_the_build_in_one(kb: KnowledgeBase, monkeypatch) -
         assert chunked.rows.tolist() == one.rows.tolist()
         assert np.allclose(chunked.weights, one.weights, atol=1e-7)
         assert np.array_equal(chunked.counts, one.counts)
+
+
+def test_an_ingest_catches_up_lexical_indexes_that_exist(tmp_path: Path) -> None:
+    """An ingest merges its tasks into lexical indexes already built (so the next query
+    does not), and builds none that were never built (an ingest should not cost a pass
+    over every task)."""
+    index_dir = tmp_path / "index"
+    with KnowledgeBase(tmp_path / "kb.sqlite", index_dir=index_dir) as kb:
+        kb.ingest([str(TRAIN / "cooking")])
+        assert kb.check_lexical()["status"] == "missing"  # never built: left alone
+        kb.similar("stir the soup", k=1)  # builds both profiles
+        kb.ingest([str(TRAIN / "welding")])
+    with KnowledgeBase(tmp_path / "kb.sqlite", index_dir=index_dir) as kb:
+        report = kb.check_lexical()
+        assert report["status"] == "ok", report  # caught up by the ingest, on disk
+        assert report["tasks_in_index"] == kb.count()

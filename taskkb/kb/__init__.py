@@ -224,6 +224,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         report.unresolved = self.store.unresolved_refs()
         for name in methods:
             self.sync_index(name, save=True)
+        if report.stored or report.updated or report.removed or report.reembedded:
+            self.sync_lexical_if_built()
         return report
 
     def _library(self, tx: Transaction, wanted: set[str], batch: Mapping[str, Tree]) -> dict:

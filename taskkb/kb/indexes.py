@@ -211,6 +211,17 @@ class IndexesMixin:
         self._sync_lexicals(save=save)
         return self._lexical[profile]
 
+    def sync_lexical_if_built(self) -> None:
+        """Catch the lexical indexes up when they exist (in memory or on disk), as an
+        ingest does at its end: the writer pays for the merge, not the next query. An
+        index never built is left to the first query that needs one (building it is a
+        pass over every task, which an ingest should not cost)."""
+        from taskkb.fields import PROFILES
+
+        paths = [self._lexical_path(p) for p in PROFILES]
+        if self._lexical or any(p is not None and p.exists() for p in paths):
+            self._sync_lexicals(save=False)
+
     def _sync_lexicals(self, *, save: bool = False, rebuild: bool = False) -> None:
         import numpy as np
 
