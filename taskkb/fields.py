@@ -175,11 +175,6 @@ def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
     return scan_comments(xml)[0]
 
 
-def tree_count(xml: str) -> int:
-    """How many ``<BehaviorTree>`` elements a file has (commented-out ones not counted)."""
-    return scan_comments(xml)[1]
-
-
 def tree_fields(tree: Tree | Node, tree_id: str = "", comments: Iterable[str] = ()
                 ) -> dict[str, list[str]]:
     """The words of each field of a tree (before analysis; see the module doc)."""

@@ -131,23 +131,7 @@ class LexicalIndex:
         """A new index: this one without ``remove`` (and without the ids of ``docs``), plus
         ``docs``; TF-IDF re-fitted over all rows (idf depends on every task)."""
         docs = list(docs)
-        vocab: list[str] = []
-        column: dict[str, int] = {}
-        r, c, v = [], [], []
-        for row, (_, terms) in enumerate(docs):
-            for term, count in terms.items():
-                if count > 0:
-                    col = column.get(term)
-                    if col is None:
-                        col = column[term] = len(vocab)
-                        vocab.append(term)
-                    r.append(row)
-                    c.append(col)
-                    v.append(count)
-        from scipy import sparse
-
-        counts = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
-                                   shape=(len(docs), len(vocab)))
+        counts, vocab = term_matrix([terms for _, terms in docs])
         ids = np.array([i for i, _ in docs], dtype=np.int64)
         return self.updated_counts(ids, counts, vocab, remove, revision)
 
@@ -494,6 +478,28 @@ def _by_column(counts: Any, mapping: np.ndarray, order: np.ndarray, n_terms: int
             np.diff(by_column.indptr))
 
 
+def term_matrix(rows: Sequence[Mapping[str, float]]) -> tuple[Any, list[str]]:
+    """Rows of term counts as ``(scipy CSR (rows, terms), vocabulary)``, the terms in the
+    order they first occur; counts that are not positive are left out."""
+    from scipy import sparse
+
+    vocab: list[str] = []
+    column: dict[str, int] = {}
+    r, c, v = [], [], []
+    for row, terms in enumerate(rows):
+        for term, count in terms.items():
+            if count > 0:
+                col = column.get(term)
+                if col is None:
+                    col = column[term] = len(vocab)
+                    vocab.append(term)
+                r.append(row)
+                c.append(col)
+                v.append(count)
+    return sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
+                             shape=(len(rows), len(vocab))), vocab
+
+
 def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mapping[str, float]]
                  ) -> tuple[Any, list[str]]:
     """Documents' term counts as the sum of their pieces' (see
@@ -501,20 +507,7 @@ def count_matrix(doc_units: Sequence[Sequence[int]], unit_terms: Sequence[Mappin
     sparse product of the document-piece incidence and the piece-term matrix."""
     from scipy import sparse
 
-    vocab: list[str] = []
-    column: dict[str, int] = {}
-    r, c, v = [], [], []
-    for unit, terms in enumerate(unit_terms):
-        for term, count in terms.items():
-            col = column.get(term)
-            if col is None:
-                col = column[term] = len(vocab)
-                vocab.append(term)
-            r.append(unit)
-            c.append(col)
-            v.append(count)
-    pieces = sparse.csr_matrix((np.asarray(v, np.float32), (r, c)),
-                               shape=(len(unit_terms), len(vocab)))
+    pieces, vocab = term_matrix(unit_terms)
     lengths = np.fromiter((len(u) for u in doc_units), dtype=np.int64, count=len(doc_units))
     flat = np.fromiter((i for u in doc_units for i in u), dtype=np.int64,
                        count=int(lengths.sum()))
@@ -572,4 +565,4 @@ def tfidf_weights(rows: np.ndarray, counts: np.ndarray, df: np.ndarray, n: int
 
 
 __all__ = ["LexicalIndex", "LexicalManifest", "QueryVector", "Vocabulary", "count_matrix",
-           "stack_counts", "tfidf_weights"]
+           "stack_counts", "term_matrix", "tfidf_weights"]
