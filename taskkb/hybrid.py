@@ -43,15 +43,18 @@ class Fused:
     dense: float
 
 
-def dense_cosines(index: VectorIndex, vector: np.ndarray, ids: Iterable[int]) -> dict[int, float]:
-    """The cosine of ``vector`` with the stored vectors of ``ids`` (0 for a zero vector)."""
-    ids = [int(i) for i in ids]
+def dense_cosines(index: VectorIndex, vector: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """The cosine of ``vector`` with the stored vectors of ``ids``, in their order (0 for an
+    id the index does not hold, and for a zero vector)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    out = np.zeros(len(ids))
     norm = float(np.linalg.norm(vector))
-    if norm == 0 or not ids:
-        return dict.fromkeys(ids, 0.0)
-    unit = index.unit_vectors(np.array(ids, dtype=np.int64))
-    cos = unit @ (np.asarray(vector, dtype=np.float64) / norm)
-    return {i: float(np.clip(c, -1, 1)) for i, c in zip(ids, cos.tolist(), strict=True)}
+    held = index.contains(ids)
+    if norm == 0 or not held.any():
+        return out
+    unit = index.unit_vectors(ids[held])
+    out[held] = np.clip(unit @ (np.asarray(vector, dtype=np.float64) / norm), -1, 1)
+    return out
 
 
 def fuse(
@@ -83,9 +86,7 @@ def fuse(
         rows = np.minimum(np.searchsorted(lexical.ids, ids), len(lexical.ids) - 1)
         hit = lexical.ids[rows] == ids
         lex[hit] = all_lex[rows[hit]]
-    present = ids[index.contains(ids)]
-    cos = dense_cosines(index, vector, present.tolist())
-    dense = np.array([cos.get(int(i), 0.0) for i in ids.tolist()])
+    dense = dense_cosines(index, vector, ids)
     score = (1 - alpha) * lex + alpha * dense
     order = np.lexsort((ids, -score))[:k]
     return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]

@@ -45,15 +45,23 @@ def angular_similarity(u: ArrayLike, v: ArrayLike) -> float:
     return float(angular_matrix(u, v)[0, 0])
 
 
+def magnitude_from_norms(norms: ArrayLike, other: ArrayLike) -> NDArray[np.float64]:
+    """Eq. (5) from vector lengths (broadcast): ``1 - |a - b| / max(a, b)``, 1 when both are
+    zero."""
+    a = np.asarray(norms, dtype=np.float64)
+    b = np.asarray(other, dtype=np.float64)
+    biggest = np.maximum(a, b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(biggest > 0, 1.0 - np.abs(a - b) / np.where(biggest > 0, biggest, 1.0),
+                        1.0)
+
+
 def magnitude_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
     """Eq. (5) for every pair of rows."""
     x = np.atleast_2d(np.asarray(a, dtype=np.float64))
     nx = np.linalg.norm(x, axis=1)
     ny = nx if b is None else np.linalg.norm(np.atleast_2d(np.asarray(b, np.float64)), axis=1)
-    biggest = np.maximum.outer(nx, ny)
-    diff = np.abs(np.subtract.outer(nx, ny))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(biggest > 0, 1.0 - diff / np.where(biggest > 0, biggest, 1.0), 1.0)
+    return magnitude_from_norms(nx[:, None], ny[None, :])
 
 
 def magnitude_similarity(u: ArrayLike, v: ArrayLike) -> float:

@@ -311,14 +311,13 @@ def _magnitudes(ids: Sequence[int], index: VectorIndex | None, vector: np.ndarra
     """Eq. (5) of the dense vectors of ``ids`` against the query's (None without one)."""
     import numpy as np
 
-    out: dict[int, float | None] = dict.fromkeys(ids)
-    if index is not None and vector is not None:
-        qnorm = float(np.linalg.norm(vector))
-        norms = index.norm_of(np.array(ids, dtype=np.int64))
-        for tid, n in zip(ids, norms.tolist(), strict=True):
-            biggest = max(n, qnorm)
-            out[tid] = 1 - abs(n - qnorm) / biggest if biggest > 0 else 1.0
-    return out
+    from taskkb.similarity import magnitude_from_norms
+
+    if index is None or vector is None:
+        return dict.fromkeys(ids)
+    norms = index.norm_of(np.array(ids, dtype=np.int64))
+    magnitude = magnitude_from_norms(norms, float(np.linalg.norm(vector)))
+    return dict(zip(ids, magnitude.tolist(), strict=True))
 
 
 def order_fused(fused: list[Fused], k: int, measure: Measure, index: VectorIndex | None,
@@ -369,15 +368,11 @@ def rank_hits(
     :meth:`KnowledgeBase.similar` for how magnitude re-ranks the angular neighbours)."""
     import numpy as np
 
-    from taskkb.similarity import angular_from_cosine
+    from taskkb.similarity import angular_from_cosine, magnitude_from_norms
 
     pool = k * RERANK_POOL if measure == "magnitude" else k
     hits = index.search(vector[None, :], pool, exclude=exclude, allow=allow)[0]
-    qnorm = float(np.linalg.norm(vector))
-    norms = index.norm_of(hits.ids)
-    biggest = np.maximum(norms, qnorm)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        magnitude = np.where(biggest > 0, 1 - np.abs(norms - qnorm) / biggest, 1.0)
+    magnitude = magnitude_from_norms(index.norm_of(hits.ids), float(np.linalg.norm(vector)))
     angular = angular_from_cosine(hits.cosine)
     order = np.arange(len(hits.ids))
     if measure == "magnitude":
