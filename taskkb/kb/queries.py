@@ -54,13 +54,16 @@ class QueriesMixin:
             return vectors[0], query
         if isinstance(query, Tree):
             resolved = self._resolve_for_query(query)
-            vector = m.embed([resolved]).vectors[0]
-            same = self.store.ids_by_content_hash([resolved.content_hash])
-            return vector, same.get(resolved.content_hash)
+            return m.embed([resolved]).vectors[0], self._own_task(resolved)
         text = str(query).strip()
         if not text:
             raise TaskKBError("empty query text")
         return np.asarray(m.embed_text([text])[0], dtype=np.float32), None
+
+    def _own_task(self, resolved: Tree) -> int | None:
+        """The stored task that is this (resolved) query tree, if any."""
+        return self.store.ids_by_content_hash([resolved.content_hash]).get(
+            resolved.content_hash)
 
     def _resolve_for_query(self, tree: Tree) -> Tree:
         from taskkb.formats import resolve_subtrees
@@ -120,10 +123,11 @@ class QueriesMixin:
                                       allow=self._category_ids(category))
         return results
 
-    def _lexical_query(self, query: Tree | int | str
+    def _lexical_query(self, query: Tree | int | str, *, resolved: bool = False
                        ) -> tuple[LexicalIndex, QueryVector, Tree | None]:
         """The lexical index for this kind of query (its profile), the query's vector in
-        it, and the query tree when there is one."""
+        it, and the query tree when there is one (``resolved``: a tree query's sub-trees are
+        linked already)."""
         from taskkb.fields import stored_terms, text_terms, tree_terms
 
         if isinstance(query, str):
@@ -137,8 +141,8 @@ class QueriesMixin:
             terms = stored_terms(task.tree_id, task.canonical_json, task.source_xml,
                                  bool(task.meta.get("main", False)), "tree")
             return lexical, lexical.query(terms), task.tree()
-        resolved = self._resolve_for_query(query)
-        return lexical, lexical.query(tree_terms(resolved)), resolved
+        tree = query if resolved else self._resolve_for_query(query)
+        return lexical, lexical.query(tree_terms(tree)), tree
 
     def _similar_fused(self, query: Tree | int | str, k: int, method: str, measure: Measure,
                        category: str | None, explain: bool, dense: str) -> list[Result]:
@@ -153,11 +157,11 @@ class QueriesMixin:
         if method == "lexical" and measure == "magnitude":
             raise TaskKBError("--measure magnitude needs a dense vector: use --method hybrid "
                               "or a dense method")
-        lexical, q, _ = self._lexical_query(query)
         own = query if isinstance(query, int) else None
-        if isinstance(query, Tree):
-            same = self.store.ids_by_content_hash([self._resolve_for_query(query).content_hash])
-            own = next(iter(same.values()), None)
+        if isinstance(query, Tree):  # linked once, for the lexical and the dense side
+            query = self._resolve_for_query(query)
+            own = self._own_task(query)
+        lexical, q, _ = self._lexical_query(query, resolved=True)
         exclude = () if own is None else (own,)
         allow = self._category_ids(category)
         pool = k * RERANK_POOL if measure == "magnitude" else k
@@ -169,7 +173,8 @@ class QueriesMixin:
                      for i, sc in zip(ids, scores, strict=True)]
             index, vector = None, None
         else:
-            vector, _ = self.query_vector(query, dense)
+            vector = (self.method(dense).embed([query]).vectors[0] if isinstance(query, Tree)
+                      else self.query_vector(query, dense)[0])
             index = self.sync_index(dense)
             if q.empty and not np.asarray(vector).any():
                 raise TaskKBError("nothing in the query is known: no term occurs in a stored "
