@@ -47,6 +47,11 @@ def index_file(base: Path, method: str, model_name: str, checksum: str, kind: st
     return base / f"{method}-{safe}-{checksum[:12]}-{kind}.faiss"
 
 
+def lexical_file(base: Path, profile: str, fields_version: int) -> Path:
+    """The lexical index file of one profile (``text``, ``tree``) in the directory ``base``."""
+    return base / f"lexical-{profile}-v{fields_version}.idx"
+
+
 def index_dir_of(db_file: Path) -> Path:
     """The directory beside a SQLite file where its index files live."""
     return db_file.with_name(db_file.name + ".index")

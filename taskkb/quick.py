@@ -14,7 +14,7 @@ import sqlite3
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from taskkb.location import index_dir_of, index_file, sqlite_file
+from taskkb.location import index_dir_of, index_file, lexical_file, sqlite_file
 
 if TYPE_CHECKING:
     from taskkb.kb import Result
@@ -111,7 +111,7 @@ def _hybrid(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     from taskkb.kb.queries import fused_results, order_fused
     from taskkb.lexical import LexicalIndex
 
-    file = index_dir_of(path) / f"lexical-tree-v{FIELDS_VERSION}.idx"
+    file = lexical_file(index_dir_of(path), "tree", FIELDS_VERSION)
     if not file.exists():
         return None
     lexical = LexicalIndex.load(file)

@@ -42,25 +42,31 @@ class IndexesMixin:
 
     # -- indexes -----------------------------------------------------------------------
 
-    def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
-        from taskkb.location import index_dir_of, index_file
+    def _index_base(self) -> Path | None:
+        """The directory of this knowledge base's derived index files (None: an in-memory
+        database, whose indexes stay in memory)."""
+        from taskkb.location import index_dir_of
 
         if self._index_dir is not None:
-            base = self._index_dir
-        else:
-            from sqlalchemy.engine import make_url
+            return self._index_dir
+        from sqlalchemy.engine import make_url
 
-            url = make_url(self.store.url)
-            if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
-                base = index_dir_of(Path(url.database))
-            elif url.get_backend_name() == "sqlite":
-                return None  # in-memory database: in-memory index
-            else:
-                import platformdirs
+        url = make_url(self.store.url)
+        if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
+            return index_dir_of(Path(url.database))
+        if url.get_backend_name() == "sqlite":
+            return None
+        import platformdirs
 
-                digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
-                base = Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
-        return index_file(base, name, model_name, checksum, self.index_kind)
+        digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
+        return Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
+
+    def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
+        from taskkb.location import index_file
+
+        base = self._index_base()
+        return None if base is None else index_file(base, name, model_name, checksum,
+                                                     self.index_kind)
 
     def sync_index(self, name: str = "word", *, save: bool = False) -> VectorIndex:
         """The index of a method, caught up with the store (any process's writes)."""
@@ -190,10 +196,10 @@ class IndexesMixin:
 
     def _lexical_path(self, profile: str = "tree") -> Path | None:
         from taskkb.fields import FIELDS_VERSION
+        from taskkb.location import lexical_file
 
-        word = self._index_path("word", "x", "x" * 12)  # the index directory, or None
-        return (None if word is None
-                else word.parent / f"lexical-{profile}-v{FIELDS_VERSION}.idx")
+        base = self._index_base()
+        return None if base is None else lexical_file(base, profile, FIELDS_VERSION)
 
     def sync_lexical(self, profile: str = "tree", *, save: bool = False) -> LexicalIndex:
         """The lexical index of a profile (``tree`` for tree queries, ``text`` for text
