@@ -116,6 +116,21 @@ def test_any_dtd_is_refused_even_harmless() -> None:
     refused('<!DOCTYPE root [<!ELEMENT root ANY>]>' + TREE, "DOCTYPE")
 
 
+def test_double_hyphen_comments_do_not_open_a_way_around_the_checks() -> None:
+    """Comments with ``--`` are read (as BehaviorTree.CPP does); DTDs, entities and the
+    limits hold all the same, before, inside or after such comments."""
+    laughs = '<!ENTITY a "lol"><!ENTITY b "&a;&a;&a;">'
+    refused(f'<!-- a -- b --><!DOCTYPE root [{laughs}]><root/>', "DOCTYPE")
+    refused(f'<!-- a -- b -- --><!DOCTYPE root [{laughs}]>' + TREE, "DOCTYPE")
+    refused('<root><!-- -- --><BehaviorTree ID="T"><A x="&a;"/></BehaviorTree></root>',
+            "Entity 'a' not defined")
+    deep = ('<root><!-- -- --><BehaviorTree ID="T">' + "<Sequence>" * 20 + "<A/>"
+            + "</Sequence>" * 20 + "</BehaviorTree></root>")
+    refused(deep, "deeper than the limit", limits=FormatLimits(max_depth=10))
+    big = '<root><!-- ' + "-- " * 400 + '--><BehaviorTree ID="T"><A/></BehaviorTree></root>'
+    refused(big, "more than the limit", limits=FormatLimits(max_bytes=1000))
+
+
 def test_undefined_entity_is_malformed() -> None:
     refused('<root><BehaviorTree ID="T"><A x="&nope;"/></BehaviorTree></root>',
             "Entity 'nope' not defined")

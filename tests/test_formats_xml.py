@@ -175,6 +175,66 @@ def test_comments_are_ignored() -> None:
     assert t.root == Node(SEQ, "Sequence", children=(Node(A, "A"),))
 
 
+def test_double_hyphen_in_comments_is_read_as_tinyxml2_reads_it() -> None:
+    """BehaviorTree.CPP (tinyxml2) ends a comment at the first ``-->`` and accepts ``--``
+    inside it (XML 1.0 does not); so does taskkb, wherever the comment is."""
+    body = """<!-- header -- v2 ----- -->
+      <BehaviorTree ID="T"><!-- a -- b --->
+        <Sequence><!----- --><A/><!-- <B/> -- not a node --></Sequence>
+      </BehaviorTree>"""
+    t = one(xml(body))
+    assert t.root == Node(SEQ, "Sequence", children=(Node(A, "A"),))
+
+
+def test_comment_rewrite_touches_comments_only() -> None:
+    from taskkb.formats.safexml import relax_comments
+
+    cdata = b'<root><A x="a--b"><![CDATA[<!-- -- -->]]></A><?pi <!-- -- --> ?>'
+    assert relax_comments(cdata + b"</root>") == cdata + b"</root>"
+    raw = b"<root>\n<!-- x -- y\n-- z --->\n<A/></root>"
+    out = relax_comments(raw)
+    # the comment ends at the first "-->": its text is " x -- y\n-- z -"
+    assert out == b"<root>\n<!-- x -  y\n-  z  -->\n<A/></root>"
+    assert len(out) == len(raw) and out.count(b"\n") == raw.count(b"\n")
+    unclosed = b"<root><!-- a -- b"
+    assert relax_comments(unclosed) is unclosed
+
+
+def test_errors_after_a_double_hyphen_comment_keep_their_line() -> None:
+    text = ('<root>\n<!-- one -- two\n -- three -->\n<BehaviorTree ID="T">\n'
+            "<Sequence>\n<A>\n</Sequence></BehaviorTree></root>")
+    with pytest.raises(FormatError) as info:
+        read_text(text, source="bad.xml")
+    assert info.value.line == 7 and "mismatch" in info.value.reason
+
+
+def test_unclosed_comment_is_still_refused() -> None:
+    with pytest.raises(FormatError, match="malformed XML"):
+        read_text('<root><BehaviorTree ID="T"><A/></BehaviorTree><!-- a -- b </root>')
+
+
+def test_stored_source_keeps_double_hyphen_comments_for_the_lexical_index(
+    tmp_path: Path,
+) -> None:
+    """The comment text the lexical index reads comes from the stored source, as written."""
+    from taskkb.fields import task_comments
+    from taskkb.kb import KnowledgeBase
+
+    text = ('<root BTCPP_format="4"><!-- pick -- then place -->\n'
+            '<BehaviorTree ID="T"><Sequence><!-- grasp -- gently --><Pick/><Place/>'
+            "</Sequence></BehaviorTree></root>\n")
+    path = tmp_path / "t.xml"
+    path.write_text(text)
+    with KnowledgeBase(str(tmp_path / "kb.sqlite")) as kb:
+        report = kb.ingest([str(path)])
+        assert report.stored == 1 and not report.rejected
+        [task_id] = kb.store.task_ids()
+        stored = kb.get(task_id)
+    assert stored.source_xml == text
+    assert task_comments(stored.source_xml, "T", True) == [" grasp -- gently ",
+                                                            " pick -- then place "]
+
+
 def test_several_trees_in_file_order_and_main() -> None:
     body = """<BehaviorTree ID="B"><X/></BehaviorTree>
       <BehaviorTree ID="A"><Y/></BehaviorTree>"""

@@ -9,6 +9,13 @@ Everything that reaches lxml has passed these checks first:
 * no DTD at all: a ``<!DOCTYPE`` in the prolog is refused before parsing, so there is no
   entity to expand (billion laughs) and no external entity or DTD to fetch (XXE).
 
+Comments are read as BehaviorTree.CPP's tinyxml2 reads them: a comment runs from ``<!--`` to
+the first ``-->``, and ``--`` inside it (which XML 1.0, and so libxml2, forbids) is accepted.
+:func:`relax_comments` makes such comments well-formed before lxml sees the bytes, in one
+linear pass that changes only ``-`` bytes inside comments into spaces (same length, same
+lines; CDATA sections and processing instructions are skipped whole). Comments are dropped
+by the parser anyway; the stored source text keeps them as written.
+
 lxml then parses with ``resolve_entities=False, no_network=True, load_dtd=False,
 dtd_validation=False, huge_tree=False`` (libxml2's own depth and text-size limits stay on), and
 XInclude is never processed. The tree's depth is checked against ``limits.max_depth``.
@@ -189,6 +196,59 @@ def _skip_prolog(text: str, source: str) -> None:
             return
 
 
+# What can hold a "<!--" that does not open a comment: CDATA sections and processing
+# instructions (an attribute value cannot hold "<" in well-formed XML, and a DOCTYPE is refused).
+_MARKUP = re.compile(rb"<!--|<!\[CDATA\[|<\?")
+_MARKUP_END = {b"<!--": b"-->", b"<![CDATA[": b"]]>", b"<?": b"?>"}
+
+
+def relax_comments(raw: bytes) -> bytes:
+    """The bytes with every comment made acceptable to libxml2, as tinyxml2 reads it.
+
+    tinyxml2 ends a comment at the first ``-->`` and allows ``--`` (and a last ``-``) inside
+    it; XML 1.0 does not. Each ``-`` that follows another ``-`` in a comment's text, and a
+    ``-`` that ends it, becomes a space: the length, the lines and the columns stay, and
+    nothing outside comments changes. Linear: each part of the text is looked at once. An
+    unclosed comment, CDATA section or PI ends the pass (lxml reports it). The delimiters
+    are ASCII, so this holds for UTF-8, US-ASCII and ISO-8859-1 bytes alike.
+    """
+    if b"<!--" not in raw:
+        return raw
+    pieces: list[bytes] = []
+    done = 0  # raw[:done] is in pieces
+    pos = 0
+    search = _MARKUP.search
+    while True:
+        m = search(raw, pos)
+        if m is None:
+            break
+        opener = m.group(0)
+        start = m.end()
+        end = raw.find(_MARKUP_END[opener], start)
+        if end < 0:
+            break
+        if opener == b"<!--":
+            body = raw[start:end]
+            if b"--" in body or body.endswith(b"-"):
+                pieces.append(raw[done:start])
+                pieces.append(_relaxed(body))
+                done = end
+        pos = end + len(_MARKUP_END[opener])
+    if not pieces:
+        return raw
+    pieces.append(raw[done:])
+    return b"".join(pieces)
+
+
+_HYPHEN_RUN = re.compile(rb"-{2,}")
+
+
+def _relaxed(body: bytes) -> bytes:
+    """A comment's text with no ``--`` and no last ``-`` (runs keep their first ``-``)."""
+    out = _HYPHEN_RUN.sub(lambda m: b"-" + b" " * (len(m.group(0)) - 1), body)
+    return out[:-1] + b" " if out.endswith(b"-") else out
+
+
 _PARSERS = threading.local()
 
 
@@ -241,7 +301,7 @@ def parse_xml(
         raise FormatError("empty file: not XML", source)
     _skip_prolog(text, source)
     try:
-        root = etree.fromstring(raw, _parser())
+        root = etree.fromstring(relax_comments(raw), _parser())
     except etree.XMLSyntaxError as exc:
         msg = one_line(_LXML_LOCATION.sub("", exc.msg or "syntax error"))
         if "Excessive depth" in msg:
@@ -321,5 +381,6 @@ __all__ = [
     "parse_xml",
     "read_bounded",
     "read_xml_file",
+    "relax_comments",
     "sniff",
 ]
