@@ -52,7 +52,9 @@ def test_rejections_are_one_line_and_name_file_line_reason(
     for path, err in rejected.items():
         text = str(err)
         assert "\n" not in text and "Traceback" not in text
-        assert err.source is not None and Path(err.source).resolve().is_relative_to(CORPORA)
+        # resolved on both sides: ../shared may be a symbolic link
+        assert err.source is not None
+        assert Path(err.source).resolve().is_relative_to(CORPORA.resolve())
         assert err.source == str(path) or "included from" in err.reason
         assert err.line is not None and err.line >= 1, text
         assert text == f"{err.source}:{err.line}: {err.reason}"
