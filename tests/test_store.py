@@ -11,6 +11,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import site
 import subprocess
 import sys
 import time
@@ -672,18 +673,26 @@ def test_installed_wheel_migrates_a_new_store(tmp_path: Path) -> None:
     assert not missing, f"not in the wheel (list the package in pyproject.toml): {missing}"
 
     venv = tmp_path / "venv"
-    subprocess.run(
-        [sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)],
-        check=True,
-    )
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     python = venv / "bin" / "python"
     subprocess.run(
-        # --ignore-installed: the same version may be installed system-wide already (CI).
-        [*pip, "--python", str(python), "install", "--no-deps", "--no-index",
-         "--ignore-installed", str(wheel)],
+        [*pip, "--python", str(python), "install", "--no-deps", "--no-index", str(wheel)],
         check=True,
         capture_output=True,
     )
+    # The dependencies come from the environment running this test, whatever it is (a
+    # virtualenv, a system interpreter): its site directories, listed after the new venv's
+    # own in a .pth file (plain paths: .pth files there, such as an editable install of
+    # taskkb, are not run, so only the wheel provides taskkb).
+    purelib = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True, capture_output=True, text=True,
+    ).stdout.strip()
+    parent_sites = [*site.getsitepackages()]
+    if site.ENABLE_USER_SITE and site.getusersitepackages() in sys.path:
+        parent_sites.append(site.getusersitepackages())
+    (Path(purelib) / "parent-env.pth").write_text(
+        "".join(f"{p}\n" for p in parent_sites if Path(p).is_dir()))
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     code = (
