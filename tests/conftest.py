@@ -84,3 +84,25 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'kb.sqlite'}"
     return request.getfixturevalue("pg_database_url")
+
+
+# -- hypothesis profiles -------------------------------------------------------------------
+#
+# ``dev`` (default) keeps hypothesis' example database in .hypothesis/, so a failure found
+# once is tried first next time. ``ci`` (chosen when env CI is set, or by
+# HYPOTHESIS_PROFILE=ci) has no database: every CI run starts clean and explores new random
+# examples (not derandomized: a fixed seed would test the same examples forever); a failure
+# prints the falsifying example and a @reproduce_failure blob to rerun it exactly.
+# ``long`` is for a deliberate soak (HYPOTHESIS_PROFILE=long). No deadline anywhere: the
+# first example of a test pays for loading models and opening databases, and the machine is
+# shared; timings belong in bench/, not in tests. Example counts per test are scaled from
+# max_examples (see tests/test_properties.py and tests/test_stateful.py).
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+settings.register_profile("dev", deadline=None)
+settings.register_profile("ci", deadline=None, database=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("long", deadline=None, max_examples=2000,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI")
+                                                              else "dev"))

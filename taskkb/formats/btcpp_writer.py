@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable
+from functools import lru_cache
 
 from lxml import etree
 
@@ -30,8 +31,17 @@ def _fail(reason: str) -> FormatError:
     return FormatError(reason, SOURCE)
 
 
+@lru_cache(maxsize=4096)
 def _is_name(text: str) -> bool:
-    return bool(_NAME.fullmatch(text))
+    """An XML name, as a compact tag or an attribute: Python's word characters are more
+    than XML's name characters (``µ``, ``²``, ``①`` are not), so lxml has the last word."""
+    if not _NAME.fullmatch(text):
+        return False
+    try:
+        etree.Element(text)
+    except ValueError:
+        return False
+    return True
 
 
 def canonicalize(tree: Tree) -> Tree:
