@@ -82,19 +82,12 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
     import numpy as np
 
     from taskkb.api import embed_trees, pick_tree
+    from taskkb.views import embed_json
 
     tree = pick_tree(file, tree_id)
     batch = embed_trees([tree], method, model)
     vector = batch.vectors[0]
-    out = {
-        "tree": tree.id,
-        "method": batch.method,
-        "model": batch.model.as_dict(),
-        "dim": int(vector.shape[0]),
-        "norm": float(np.linalg.norm(vector)),
-        "vector": [float(x) for x in vector],
-        "oov": list(batch.oov[0]),
-    }
+    out = embed_json(tree, batch)
     if as_json:
         click.echo(json.dumps(out))
         return
@@ -151,11 +144,10 @@ def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
     except KeyboardInterrupt:
         raise _Interrupted("interrupted: every batch committed so far is kept; run the same "
                            "command again to finish") from None
-    out = report.as_dict()
     if as_json:
-        click.echo(json.dumps({k: out[k] for k in
-                               ("files", "stored", "duplicates", "updated", "rejected",
-                                "unresolved")}))
+        from taskkb.views import ingest_json
+
+        click.echo(json.dumps(ingest_json(report)))
         return
     click.echo(f"files read      {report.files}")
     click.echo(f"tasks stored    {report.stored}")
@@ -242,11 +234,9 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
         results = _kb(ctx).similar(query, k, method=method, measure=measure,
                                    category=category, explain=explain, dense=dense)
     if as_json:
-        click.echo(json.dumps([{"rank": r.rank, "id": r.id, "tree": r.tree,
-                                "category": r.category, "score": r.score,
-                                "angular": r.angular, "magnitude": r.magnitude,
-                                **({"explain": r.explain} if explain else {})}
-                               for r in results]))
+        from taskkb.views import results_json
+
+        click.echo(json.dumps(results_json(results, explain)))
         return
     fused = method in ("hybrid", "lexical") and measure != "magnitude"
     header = ["rank", "id", "tree", "category", "score" if fused else "angular"]
@@ -314,8 +304,13 @@ def init(ctx: click.Context) -> None:
 @click.argument("task_id", type=int)
 @click.option("--xml", "as_xml", is_flag=True, help="Print the tree as BehaviorTree.CPP XML.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
+@click.option("--source", "as_source", is_flag=True,
+              help="Print the task's own <BehaviorTree> element as it was read.")
+@click.option("--file", "whole_file", is_flag=True,
+              help="Print the whole file the task was read from.")
 @click.pass_context
-def show(ctx: click.Context, task_id: int, as_xml: bool, as_json: bool) -> None:
+def show(ctx: click.Context, task_id: int, as_xml: bool, as_json: bool, as_source: bool,
+         whole_file: bool) -> None:
     """Show one stored task: its labels and its tree.
 
     \b
@@ -324,7 +319,14 @@ def show(ctx: click.Context, task_id: int, as_xml: bool, as_json: bool) -> None:
     """
     from taskkb.api import outline
 
-    task = _kb(ctx).get(task_id)
+    kb = _kb(ctx)
+    if as_source or whole_file:
+        text = kb.source_of(task_id, whole_file=whole_file)
+        if text is None:
+            raise TaskKBError(f"task {task_id} was stored without its source text")
+        click.echo(text, nl=not text.endswith("\n"))
+        return
+    task = kb.get(task_id)
     tree = task.tree()
     if as_xml:
         from taskkb.formats import write_xml
@@ -332,10 +334,9 @@ def show(ctx: click.Context, task_id: int, as_xml: bool, as_json: bool) -> None:
         click.echo(write_xml(tree), nl=False)
         return
     if as_json:
-        click.echo(json.dumps({"id": task.id, "tree": task.tree_id, "source": task.source,
-                               "category": task.category, "tags": list(task.tags),
-                               "meta": task.meta, "content_hash": task.content_hash,
-                               "nodes": tree.root.size(), "root": tree.root.to_dict()}))
+        from taskkb.views import task_json
+
+        click.echo(json.dumps(task_json(task, tree)))
         return
     click.echo(f"id        {task.id}")
     click.echo(f"tree      {task.tree_id}")
@@ -363,8 +364,9 @@ def list_tasks(ctx: click.Context, category: str | None, limit: int | None,
     """
     tasks = _kb(ctx).store.find_summaries(category=category, limit=limit)
     if as_json:
-        click.echo(json.dumps([{"id": t.id, "tree": t.tree_id, "category": t.category,
-                                "tags": list(t.tags), "source": t.source} for t in tasks]))
+        from taskkb.views import summary_json
+
+        click.echo(json.dumps([summary_json(t) for t in tasks]))
         return
     if not tasks:
         click.echo("no tasks")
@@ -488,8 +490,9 @@ def compare(ctx: click.Context, trees: tuple[str, ...], method: str, plot_to: st
         heatmap({"angular, Eq. (4)": ang, "magnitude, Eq. (5)": mag}, labels, Path(plot_to),
                 title=f"{method} method")
     if as_json:
-        click.echo(json.dumps({"trees": labels, "method": method, "angular": ang.tolist(),
-                               "magnitude": mag.tolist()}))
+        from taskkb.views import compare_json
+
+        click.echo(json.dumps(compare_json(labels, method, ang, mag)))
         return
     for title, matrix in (("angular similarity, Eq. (4)", ang),
                           ("magnitude similarity, Eq. (5)", mag)):
@@ -632,6 +635,52 @@ def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
             retrieval.write_section(searched, docs)
     click.echo(f"results and figures written to {out_dir}"
                + (f"; comparison with the paper in {docs}" if docs else ""))
+
+
+@cli.command()
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="The address to listen on (0.0.0.0: every interface).")
+@click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True)
+@click.option("--token", envvar="TASKKB_TOKEN", metavar="TOKEN",
+              help="The token writes need (default: $TASKKB_TOKEN; none: writes refused).")
+@click.option("--token-reads", is_flag=True, help="Reads need the token too.")
+@click.option("--cors-origin", "cors_origins", multiple=True, metavar="ORIGIN",
+              help="Allow cross-origin requests from this origin (repeatable; default: none).")
+@click.option("--db", "serve_db", metavar="PATH|URL", help="The knowledge base (as taskkb --db).")
+@click.option("--max-upload-mb", type=click.IntRange(min=1), default=64, show_default=True,
+              help="Largest upload request, in MiB.")
+@click.option("--max-files", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Most files in one upload, and members in one archive.")
+@click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]),
+              default="info", show_default=True)
+@click.option("--no-access-log", is_flag=True, help="No line per request on standard error.")
+@click.pass_context
+def serve(ctx: click.Context, host: str, port: int, token: str | None, token_reads: bool,
+          cors_origins: tuple[str, ...], serve_db: str | None, max_upload_mb: int,
+          max_files: int, log_level: str, no_access_log: bool) -> None:
+    """Serve the knowledge base over HTTP: a JSON API, its docs at /docs, and a web page.
+
+    Reads are open (unless --token-reads); writes need the token. Several servers can
+    share one PostgreSQL knowledge base (docs/server.md).
+
+    \b
+    Example:
+      TASKKB_TOKEN=$(python -c 'import secrets; print(secrets.token_urlsafe())') \\
+        taskkb --db kb.sqlite serve --port 8000
+    """
+    from taskkb.server import ServerConfig, UploadLimits
+    from taskkb.server import serve as run_server
+
+    root = ctx.find_root().obj
+    limits = UploadLimits(max_total=max_upload_mb * 1024 * 1024, max_files=max_files)
+    config = ServerConfig(db=serve_db or root["db"], index_kind=root["index_kind"],
+                          token=token or None, token_reads=token_reads,
+                          cors_origins=cors_origins, limits=limits)
+    writes = "need the token" if config.token else "disabled (no --token)"
+    click.echo(f"taskkb serving http://{host}:{port} (writes {writes}; API docs at /docs)",
+               err=True)
+    run_server(config, host=host, port=port, log_level=log_level,
+               access_log=not no_access_log)
 
 
 @cli.group()
