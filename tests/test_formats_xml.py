@@ -200,6 +200,32 @@ def test_comment_rewrite_touches_comments_only() -> None:
     assert relax_comments(unclosed) is unclosed
 
 
+def test_lt_in_attribute_values_is_read_as_tinyxml2_reads_it() -> None:
+    """tinyxml2 reads an attribute value up to its quote, ``<`` included; so does taskkb."""
+    t = one(xml("""<BehaviorTree ID="T"><Sequence>
+        <SetBlackboard output_key="Back" value="<;0.5"/><Cmp op='a<b' x="1&lt;2"/>
+        <!-- <A y="<"> --><![CDATA[ <x a="<"> ]]></Sequence></BehaviorTree>"""))
+    assert t.root == Node(SEQ, "Sequence", children=(
+        Node(A, "SetBlackboard", ports={"output_key": "Back", "value": "<;0.5"}),
+        Node(A, "Cmp", ports={"op": "a<b", "x": "1<2"})))
+    with pytest.raises(FormatError) as info:  # still malformed elsewhere: still refused
+        read_text('<root>\n<BehaviorTree ID="T">\n<A v="<"/>\n<B></C></BehaviorTree></root>')
+    assert info.value.line == 4 and "mismatch" in info.value.reason
+
+
+def test_a_v3_only_decorator_used_as_a_leaf_is_the_file_s_own_action() -> None:
+    """BehaviorTree.CPP v4 has no BlackboardCheckString: a leaf of that name is a node the
+    file's program registers (an action, by shape); with one child it is a decorator."""
+    t = one(xml("""<BehaviorTree ID="T"><Sequence>
+        <BlackboardCheckString value_A="{a}" value_B="x"/>
+        <BlackboardCheckString value_A="{a}" value_B="y"><Go/></BlackboardCheckString>
+        <RateController/></Sequence></BehaviorTree>"""))
+    kinds = [c.kind for c in t.root.children]
+    assert kinds == [A, DEC, A]
+    with pytest.raises(FormatError, match="control node 'Fallback' has no children"):
+        one(xml('<BehaviorTree ID="T"><Fallback/></BehaviorTree>'))  # a v4 built-in
+
+
 def test_errors_after_a_double_hyphen_comment_keep_their_line() -> None:
     text = ('<root>\n<!-- one -- two\n -- three -->\n<BehaviorTree ID="T">\n'
             "<Sequence>\n<A>\n</Sequence></BehaviorTree></root>")

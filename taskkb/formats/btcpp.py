@@ -75,10 +75,12 @@ def classify_compact(
     Order: a BehaviorTree.CPP built-in (or its v3 alias) is what the catalog says; else a
     ``<TreeNodesModel>`` entry (kept finer by the catalog when both agree it is a control
     node: Nav2's ``PipelineSequence`` stays a sequence); else a known non-built-in (Nav2,
-    v3-only); else a tree ID of the file (v3's "ID as element name" sub-tree call); else by
-    shape: with children a ``CONTROL`` node, without an ``ACTION``. (The reader does not
-    apply the tree-ID rule to a tree's own ID: ``<X/>`` inside ``<BehaviorTree ID="X">`` is
-    taken for an action of the same name, not for endless recursion.)
+    v3-only) when the shape fits its kind (a leaf ``BlackboardCheckString``, which
+    BehaviorTree.CPP v4 does not know, is the file's own action); else a tree ID of the
+    file (v3's "ID as element name" sub-tree call); else by shape: with children a
+    ``CONTROL`` node, without an ``ACTION``. (The reader does not apply the tree-ID rule to
+    a tree's own ID: ``<X/>`` inside ``<BehaviorTree ID="X">`` is taken for an action of the
+    same name, not for endless recursion.)
     """
     known = catalog.lookup(node_id)
     if known is not None and known.builtin:
@@ -88,8 +90,10 @@ def classify_compact(
         if known is not None and model_category(known.kind) == declared:
             return known.kind
         return declared
-    if known is not None:
+    if known is not None and known.kind.is_leaf_kind != has_children:
         return known.kind
+    # Unknown, or a known non-built-in used in a shape its kind cannot have (BehaviorTree.CPP
+    # v4 does not register it: it is the file's own node, as with any unknown ID).
     if not has_children and node_id in tree_ids:
         return Kind.SUBTREE
     return Kind.CONTROL if has_children else Kind.ACTION

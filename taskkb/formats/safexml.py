@@ -14,7 +14,9 @@ the first ``-->``, and ``--`` inside it (which XML 1.0, and so libxml2, forbids)
 :func:`relax_comments` makes such comments well-formed before lxml sees the bytes, in one
 linear pass that changes only ``-`` bytes inside comments into spaces (same length, same
 lines; CDATA sections and processing instructions are skipped whole). Comments are dropped
-by the parser anyway; the stored source text keeps them as written.
+by the parser anyway; the stored source text keeps them as written. Likewise tinyxml2 reads
+a ``<`` inside an attribute value: when libxml2 refuses one, :func:`escape_lt_in_attributes`
+writes each such ``<`` as ``&lt;`` and the text is parsed again (same value, same lines).
 
 lxml then parses with ``resolve_entities=False, no_network=True, load_dtd=False,
 dtd_validation=False, huge_tree=False`` (libxml2's own depth and text-size limits stay on), and
@@ -249,6 +251,61 @@ def _relaxed(body: bytes) -> bytes:
     return out[:-1] + b" " if out.endswith(b"-") else out
 
 
+# A start tag's name, then one attribute at a time (anchored matches: linear, no backtracking).
+_TAG_NAME = re.compile(rb"[^\s/>!?<]+")
+_ATTRIBUTE = re.compile(rb"""\s+[^\s=/>]+\s*=\s*("[^"]*"|'[^']*')""")
+_TAG_CLOSE = re.compile(rb"\s*/?>")
+_UNESCAPED_LT = "Unescaped '<' not allowed in attributes values"
+
+
+def escape_lt_in_attributes(raw: bytes) -> bytes:
+    """The bytes with each ``<`` inside a quoted attribute value written ``&lt;``.
+
+    tinyxml2 reads an attribute value up to its closing quote, ``<`` included; XML 1.0 (and
+    libxml2) requires ``&lt;``. So the value read is the same ``<``. One pass over the markup:
+    comments, CDATA sections and PIs are skipped whole; a start tag that is not a name and
+    quoted attributes ends the pass there (lxml reports what is wrong). Lines do not change
+    (columns after such a ``<`` move by three).
+    """
+    pieces: list[bytes] = []
+    done = pos = 0
+    n = len(raw)
+    while True:
+        at = raw.find(b"<", pos)
+        if at < 0 or at + 1 >= n:
+            break
+        closer = next((end for opener, end in _MARKUP_END.items()
+                       if raw.startswith(opener, at)), None)
+        if closer is not None:
+            end = raw.find(closer, at + 2)
+            if end < 0:
+                break
+            pos = end + len(closer)
+            continue
+        if raw[at + 1] in b"/!":  # an end tag (or a DOCTYPE, refused before this)
+            pos = at + 2
+            continue
+        name = _TAG_NAME.match(raw, at + 1)
+        if name is None:
+            break
+        pos = name.end()
+        while (attr := _ATTRIBUTE.match(raw, pos)) is not None:
+            value_start, value_end = attr.span(1)
+            if b"<" in raw[value_start:value_end]:
+                pieces.append(raw[done:value_start])
+                pieces.append(raw[value_start:value_end].replace(b"<", b"&lt;"))
+                done = value_end
+            pos = attr.end()
+        close = _TAG_CLOSE.match(raw, pos)
+        if close is None:
+            break
+        pos = close.end()
+    if not pieces:
+        return raw
+    pieces.append(raw[done:])
+    return b"".join(pieces)
+
+
 _PARSERS = threading.local()
 
 
@@ -301,7 +358,18 @@ def parse_xml(
         raise FormatError("empty file: not XML", source)
     _skip_prolog(text, source)
     try:
-        root = etree.fromstring(relax_comments(raw), _parser())
+        relaxed = relax_comments(raw)
+        try:
+            root = etree.fromstring(relaxed, _parser())
+        except etree.XMLSyntaxError as first:
+            # tinyxml2 reads a "<" in an attribute value; read it too (only then: the
+            # common case pays nothing).
+            if _UNESCAPED_LT not in (first.msg or ""):
+                raise
+            escaped = escape_lt_in_attributes(relaxed)
+            if escaped is relaxed:
+                raise
+            root = etree.fromstring(escaped, _parser())
     except etree.XMLSyntaxError as exc:
         msg = one_line(_LXML_LOCATION.sub("", exc.msg or "syntax error"))
         if "Excessive depth" in msg:
@@ -378,6 +446,7 @@ __all__ = [
     "FormatLimits",
     "check_bytes",
     "decode_strict",
+    "escape_lt_in_attributes",
     "parse_xml",
     "read_bounded",
     "read_xml_file",
