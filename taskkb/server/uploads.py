@@ -225,6 +225,7 @@ def _untar(label: str, data: bytes, limits: UploadLimits) -> list[tuple[str, byt
                     continue
                 if not member.isfile():
                     what = ("a link" if member.issym() or member.islnk() else
+                            "a FIFO" if member.isfifo() else
                             "a device" if member.isdev() else "not a regular file")
                     raise TaskKBError(f"{label}: member {member.name!r} is {what}: archive "
                                       "refused")
@@ -260,10 +261,10 @@ def _unzip(label: str, data: bytes, limits: UploadLimits) -> list[tuple[str, byt
                                   "archive refused")
             for info in infos:
                 name = member_name(info.filename, label)
-                mode = info.external_attr >> 16
+                mode = info.external_attr >> 16  # Unix mode, when a Unix zip wrote one
                 if info.is_dir():
                     continue
-                if mode and not stat.S_ISREG(mode):
+                if stat.S_IFMT(mode) and not stat.S_ISREG(mode):
                     what = "a link" if stat.S_ISLNK(mode) else "not a regular file"
                     raise TaskKBError(f"{label}: member {info.filename!r} is {what}: archive "
                                       "refused")
