@@ -32,14 +32,13 @@ and the rest is stemmed with the Snowball English stemmer (PyStemmer), so that "
 
 from __future__ import annotations
 
-import html
 import json
-import re
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from functools import lru_cache
 from typing import Any
 
+from taskkb.formats.markup import scanned
 from taskkb.text import STOP_WORDS, split_identifier
 from taskkb.tree import Kind, Node, Tree
 
@@ -64,8 +63,6 @@ DESCRIPTION_KEYS = frozenset({"_description", "description", "_doc", "doc", "_co
                               "comment", "_note", "note"})
 MAX_QUERY_CHARS = 10_000
 
-_ID_ATTR = re.compile(r"""(?:^|\s)ID\s*=\s*(?:"([^"<]*)"|'([^'<]*)')""")
-_TREE_TAG = "<BehaviorTree"
 _LEAFY = frozenset({Kind.ACTION, Kind.CONDITION, Kind.SUBTREE})
 _LEAFY_NAMES = frozenset(k.value for k in _LEAFY)
 
@@ -98,76 +95,10 @@ def _split(text: str) -> tuple[str, ...]:
 
 
 def scan_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
-    """The XML comments of a file, by the ID of the ``<BehaviorTree>`` that holds them and
-    under ``None`` those outside every tree (the file's own); and how many trees it has.
-
-    One pass over the markup, linear in the text whatever it holds (no backtracking: a file
-    is untrusted): comments, processing instructions and CDATA sections are skipped as
-    wholes, so a tree or a comment inside one of them does not count, and an unclosed one
-    ends the scan. IDs are unescaped as XML does (``C&amp;D`` is the tree ``C&D``).
-    """
-    out: dict[str | None, list[str]] = {}
-    trees = 0
-    current: str | None = None  # the ID of the tree being read, None outside every tree
-    pos, n = 0, len(xml)
-    while True:
-        at = xml.find("<", pos)
-        if at < 0 or at + 1 >= n:
-            break
-        if xml.startswith("<!--", at):
-            end = xml.find("-->", at + 4)
-            if end < 0:
-                break
-            out.setdefault(current, []).append(xml[at + 4 : end])
-            pos = end + 3
-        elif xml.startswith("<?", at):
-            end = xml.find("?>", at + 2)
-            pos = n if end < 0 else end + 2
-        elif xml.startswith("<![CDATA[", at):
-            end = xml.find("]]>", at + 9)
-            pos = n if end < 0 else end + 3
-        elif xml.startswith(_TREE_TAG, at) and (
-                at + len(_TREE_TAG) < n and xml[at + len(_TREE_TAG)] in " \t\r\n/>"):
-            end = _tag_end(xml, at)
-            if end < 0:
-                break
-            trees += 1
-            head = xml[at + len(_TREE_TAG) : end]
-            if not head.rstrip().endswith("/"):  # <BehaviorTree .../> holds nothing
-                ident = _ID_ATTR.search(head)
-                raw = (ident.group(1) if ident.group(1) is not None else ident.group(2)
-                       ) if ident else ""
-                current = html.unescape(raw)
-            pos = end + 1
-        elif xml.startswith("</BehaviorTree", at):
-            current = None
-            pos = at + 14
-        else:
-            pos = at + 1
-    return out, trees
-
-
-def _tag_end(xml: str, at: int) -> int:
-    """The index of the ``>`` that ends the start tag at ``at`` (a ``>`` inside a quoted
-    value skipped), or -1. Linear: each kind of character is looked for forward only, each
-    search remembered until it is passed."""
-    pos = at + 1
-    found = {'"': -2, "'": -2, ">": -2}  # next known position of each, -2: not looked yet
-    while True:
-        for c in found:
-            if found[c] != -1 and found[c] < pos:
-                found[c] = xml.find(c, pos)
-        gt = found[">"]
-        if gt < 0:
-            return -1
-        quotes = [found[q] for q in "\"'" if 0 <= found[q] < gt]
-        if not quotes:
-            return gt
-        q = min(quotes)
-        close = xml.find(xml[q], q + 1)
-        if close < 0:
-            return -1
-        pos = close + 1
+    """The comments of a file by tree ID (None: the file's own) and its number of trees
+    (see :func:`taskkb.formats.markup.scan_markup`)."""
+    found = scanned(xml)
+    return found.comments, found.trees
 
 
 def comments_by_tree(xml: str) -> dict[str | None, list[str]]:
@@ -277,17 +208,12 @@ def tree_surface_forms(tree: Tree | Node) -> dict[str, str]:
     return out
 
 
-@lru_cache(maxsize=4)  # the tasks of one file come one after another
-def _file_comments(xml: str) -> tuple[dict[str | None, list[str]], int]:
-    return scan_comments(xml)
-
-
 def task_comments(xml: str | None, tree_id: str, is_main: bool) -> list[str]:
     """A stored task's comments: its own tree's, and the file's for its main (or only)
     tree."""
     if not xml or "<!--" not in xml:
         return []
-    found, trees = _file_comments(xml)
+    found, trees = scan_comments(xml)
     own = list(found.get(tree_id, ()))
     if is_main or trees <= 1:
         own += found.get(None, [])

@@ -19,7 +19,7 @@ from taskkb.location import index_dir_of, index_file, lexical_file, sqlite_file
 if TYPE_CHECKING:
     from taskkb.kb import Result
 
-SCHEMA_HEAD = "0001"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
+SCHEMA_HEAD = "0002"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
 
 
 def similar_by_id(
@@ -110,6 +110,7 @@ def _hybrid(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     from taskkb.kb.common import RERANK_POOL
     from taskkb.kb.queries import fused_results, order_fused
     from taskkb.lexical import LexicalIndex
+    from taskkb.store.packing import unpack
 
     file = lexical_file(index_dir_of(path), "tree", FIELDS_VERSION)
     if not file.exists():
@@ -117,12 +118,14 @@ def _hybrid(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     lexical = LexicalIndex.load(file)
     if lexical.revision != revision:  # its count was checked when it was caught up
         return None
-    row = con.execute("SELECT tree_id, canonical_json, source_xml, meta FROM tasks "
-                      "WHERE id = ?", (task_id,)).fetchone()
+    row = con.execute("SELECT t.tree_id, t.tree_json, s.data, t.meta FROM tasks AS t "
+                      "LEFT JOIN sources AS s ON s.id = t.source_id WHERE t.id = ?",
+                      (task_id,)).fetchone()
     if row is None:
         return None
     is_main = bool(json.loads(row[3] or "{}").get("main", False))
-    q = lexical.query(stored_terms(row[0], row[1], row[2], is_main, "tree"))
+    source = None if row[2] is None else unpack(row[2])
+    q = lexical.query(stored_terms(row[0], unpack(row[1]), source, is_main, "tree"))
     pool = k * RERANK_POOL if measure == "magnitude" else k
     fused = hybrid.fuse(lexical, q, index, vector, pool, hybrid.ALPHA_TREE,
                         exclude=(task_id,), pool=max(hybrid.POOL, pool))

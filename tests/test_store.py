@@ -42,7 +42,8 @@ from taskkb.store import (
 from taskkb.tree import Kind, Node, Tree
 
 ROOT = Path(__file__).resolve().parents[1]
-TABLES = {"meta", "models", "tasks", "task_sources", "embeddings", "subtree_refs", "removals"}
+TABLES = {"meta", "models", "tasks", "task_sources", "embeddings", "subtree_refs", "removals",
+          "sources"}
 
 
 @dataclass(frozen=True)
@@ -135,7 +136,7 @@ def test_first_use_creates_the_schema(db_url: str) -> None:
     assert TABLES | {"alembic_version"} <= set(insp.get_table_names())
     with s.engine.connect() as conn:
         version = conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar_one()
-        assert version == "0001"
+        assert version == SCHEMA_HEAD
         assert conn.exec_driver_sql("SELECT id, revision FROM meta").all() == [(1, 0)]
     assert s.count() == 0 and s.revision() == 0
     s.close()
@@ -723,7 +724,7 @@ def test_bulk_insert_memo_keeps_values_of_equal_hash_apart() -> None:
     hashing alike) must stay themselves, at any depth."""
     import json as _json
 
-    from taskkb.store import _memoized
+    from taskkb.store.sql import _memoized
 
     calls: list[object] = []
 

@@ -384,6 +384,18 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
             raise TaskKBError(f"no task with id {task_id} in {self.store!r}")
         return task
 
+    def source_of(self, task_id: int, *, whole_file: bool = False) -> str | None:
+        """The source a stored task was read from: its own ``<BehaviorTree>`` element as
+        written (comments kept), or the whole file (``whole_file``, or when the file is not
+        XML); None when it was stored without one."""
+        from taskkb.formats.markup import tree_element
+
+        task = self.get(task_id)
+        text = task.source_xml
+        if text is None or whole_file:
+            return text
+        return tree_element(text, task.tree_id) or text
+
     def count(self) -> int:
         """Number of stored tasks."""
         return self.store.count()

@@ -30,66 +30,54 @@ the one cheap query that tells whether any process wrote since.
 The package, by responsibility: :mod:`~taskkb.store.schema` (tables, ``SCHEMA_HEAD``),
 :mod:`~taskkb.store.records` (the dataclasses), :mod:`~taskkb.store.engine` (URLs, engines,
 migrations), :mod:`~taskkb.store.sql` (shared SQL helpers), :mod:`~taskkb.store.reads`
-(:class:`Reader`), :mod:`~taskkb.store.writes` (:class:`Transaction`); this module holds
-:class:`Store` and :func:`open_store` and re-exports the rest, so ``from taskkb.store import X``
-works for every name.
+(:class:`Reader`), :mod:`~taskkb.store.writes` (:class:`Transaction`); :mod:`~taskkb.store.packing`
+(how text is compressed and named), :mod:`~taskkb.store.facade` (:class:`Store`,
+:func:`open_store`). This module re-exports every public name lazily, so ``from taskkb.store
+import X`` works for every name, while ``taskkb.store.packing`` loads without SQLAlchemy
+(the read-only fast path of :mod:`taskkb.quick` uses it).
 """
 
 from __future__ import annotations
 
-import os
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from typing import TYPE_CHECKING, Concatenate, ParamSpec, TypeVar
-
-import sqlalchemy as sa
-from sqlalchemy.engine import Engine
-
-from taskkb.store.engine import (
-    _WRITE,
-    SQLITE_BUSY_TIMEOUT_MS,
-    SQLITE_CACHE_KIB,
-    SQLITE_CHECKPOINT_PAGES,
-    _ensure_schema,
-    _wrap_db_error,
-    alembic_config,
-    display_url,
-    make_engine,
-    migrations_dir,
-    resolve_url,
-    upgrade,
-)
-from taskkb.store.reads import Reader
-from taskkb.store.records import (
-    STDIN_SOURCE,
-    AddOutcome,
-    EmbeddingRow,
-    EmbeddingStats,
-    ModelLike,
-    Status,
-    StoredModel,
-    StoredTask,
-    TaskRecord,
-    TaskSummary,
-    UpgradeResult,
-)
-from taskkb.store.schema import (
-    NAMING_CONVENTION,
-    SCHEMA_HEAD,
-    embeddings,
-    meta,
-    metadata,
-    models,
-    removals,
-    subtree_refs,
-    task_sources,
-    tasks,
-)
-from taskkb.store.sql import _memoized as _memoized
-from taskkb.store.writes import Transaction
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    import numpy as np
+    from taskkb.store.facade import (
+        NAMING_CONVENTION,
+        SCHEMA_HEAD,
+        SQLITE_BUSY_TIMEOUT_MS,
+        SQLITE_CACHE_KIB,
+        SQLITE_CHECKPOINT_PAGES,
+        STDIN_SOURCE,
+        AddOutcome,
+        EmbeddingRow,
+        EmbeddingStats,
+        ModelLike,
+        Reader,
+        Status,
+        Store,
+        StoredModel,
+        StoredTask,
+        TaskRecord,
+        TaskSummary,
+        Transaction,
+        UpgradeResult,
+        alembic_config,
+        display_url,
+        embeddings,
+        make_engine,
+        meta,
+        metadata,
+        migrations_dir,
+        models,
+        open_store,
+        removals,
+        resolve_url,
+        subtree_refs,
+        task_sources,
+        tasks,
+        upgrade,
+    )
 
 __all__ = [
     "NAMING_CONVENTION",
@@ -128,191 +116,21 @@ __all__ = [
     "upgrade",
 ]
 
-_P = ParamSpec("_P")
-_R = TypeVar("_R")
 
+def __getattr__(name: str) -> Any:
+    """The facade's names, imported on first use."""
+    import importlib
 
-def open_store(db: str | os.PathLike[str] | None = None, *, migrate: bool = True) -> Store:
-    """Open (creating and migrating as needed) the store named by ``db``; see
-    :func:`resolve_url`. With ``migrate=False`` a missing or old schema is an error."""
-    url = resolve_url(db)
-    engine = make_engine(url)
+    if name.startswith("__"):
+        raise AttributeError(name)
+    facade = importlib.import_module("taskkb.store.facade")
     try:
-        _ensure_schema(engine, url, migrate)
-    except sa.exc.SQLAlchemyError as exc:
-        engine.dispose()
-        raise _wrap_db_error(exc, url) from None
-    except BaseException:
-        engine.dispose()
-        raise
-    return Store(engine, url)
+        value = getattr(facade, name)
+    except AttributeError:
+        raise AttributeError(f"module 'taskkb.store' has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
 
 
-# -- the store ----------------------------------------------------------------------------
-
-
-def _shortcut(
-    method: Callable[..., _R], owner: str, run: Callable[..., _R]
-) -> Callable[..., _R]:
-    """Name ``run`` after ``method`` (for ``help()`` and tracebacks), pointing to ``owner``."""
-    name = method.__name__
-    run.__name__ = name
-    run.__qualname__ = f"Store.{name}"
-    # Profiles (cProfile keys by code object) and tracebacks then name the method, not "run".
-    run.__code__ = run.__code__.replace(co_name=name, co_qualname=f"Store.{name}")
-    run.__doc__ = f"See :meth:`{owner}.{name}`."
-    run.__wrapped__ = method  # type: ignore[attr-defined]  # inspect.signature shows its own
-    return run
-
-
-def _read(method: Callable[Concatenate[Reader, _P], _R]) -> Callable[Concatenate[Store, _P], _R]:
-    """A :class:`Store` shortcut: ``method`` in a snapshot of its own."""
-
-    def run(self: Store, /, *args: _P.args, **kwargs: _P.kwargs) -> _R:
-        with self.snapshot() as r:
-            return method(r, *args, **kwargs)
-
-    return _shortcut(method, "Reader", run)
-
-
-def _write(
-    method: Callable[Concatenate[Transaction, _P], _R],
-) -> Callable[Concatenate[Store, _P], _R]:
-    """A :class:`Store` shortcut: ``method`` in a transaction of its own."""
-
-    def run(self: Store, /, *args: _P.args, **kwargs: _P.kwargs) -> _R:
-        with self.transaction() as tx:
-            return method(tx, *args, **kwargs)
-
-    return _shortcut(method, "Transaction", run)
-
-
-class Store:
-    """The database behind a knowledge base. Use :func:`open_store` to get one.
-
-    Reads go through :meth:`snapshot` (or the shortcuts below, one snapshot each); writes go
-    through :meth:`transaction`, all or nothing. The shortcut write methods each run in a
-    transaction of their own.
-    """
-
-    def __init__(self, engine: Engine, url: str) -> None:
-        self._engine = engine
-        self._writer = engine.execution_options(**{_WRITE: True})
-        self.url = url
-
-    @property
-    def dialect(self) -> str:
-        """``"sqlite"``, ``"postgresql"``, ..."""
-        return self._engine.dialect.name
-
-    @property
-    def engine(self) -> Engine:
-        """The SQLAlchemy engine (for tests and tools)."""
-        return self._engine
-
-    def close(self) -> None:
-        """Release every pooled connection."""
-        self._engine.dispose()
-
-    def __enter__(self) -> Store:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def __repr__(self) -> str:
-        return f"Store({display_url(self.url)!r})"
-
-    @contextmanager
-    def snapshot(self) -> Iterator[Reader]:
-        """A consistent read view (one read transaction) for several queries."""
-        conn = self._engine.connect()
-        if self.dialect == "postgresql":
-            conn = conn.execution_options(isolation_level="REPEATABLE READ")
-        try:
-            with conn.begin():
-                yield Reader(conn)
-        finally:
-            conn.close()
-
-    @contextmanager
-    def transaction(self) -> Iterator[Transaction]:
-        """One write, all or nothing: commits when the block ends, rolls back on an error.
-
-        Takes the store's writer lock and the next revision first; a block that changed
-        nothing is rolled back, leaving the revision as it was.
-        """
-        with self._writer.connect() as conn:
-            trans = conn.begin()
-            try:
-                seq = conn.execute(
-                    sa.update(meta)
-                    .where(meta.c.id == 1)
-                    .values(revision=meta.c.revision + 1)
-                    .returning(meta.c.revision)
-                ).scalar_one()
-                tx = Transaction(conn, int(seq))
-                yield tx
-            except BaseException:
-                trans.rollback()
-                raise
-            if tx.dirty:
-                trans.commit()
-            else:
-                trans.rollback()
-
-    # -- shortcuts: reads (one snapshot each), the same signatures as Reader's --
-
-    revision = _read(Reader.revision)
-    count = _read(Reader.count)
-    get_task = _read(Reader.get_task)
-    get_tasks = _read(Reader.get_tasks)
-    get_task_summaries = _read(Reader.get_task_summaries)
-    find_summaries = _read(Reader.find_summaries)
-    task_ids = _read(Reader.task_ids)
-    find_tasks = _read(Reader.find_tasks)
-    tasks_by_tree_id = _read(Reader.tasks_by_tree_id)
-    ids_by_content_hash = _read(Reader.ids_by_content_hash)
-    sources_of = _read(Reader.sources_of)
-    models = _read(Reader.models)
-    embedding_stats = _read(Reader.embedding_stats)
-    max_embedding_id = _read(Reader.max_embedding_id)
-    get_embeddings = _read(Reader.get_embeddings)
-    removed_since = _read(Reader.removed_since)
-    refs_of = _read(Reader.refs_of)
-    tasks_referring_to = _read(Reader.tasks_referring_to)
-    unresolved_refs = _read(Reader.unresolved_refs)
-
-    def iter_embeddings(
-        self,
-        method: str,
-        model_id: int,
-        *,
-        after_id: int = 0,
-        since: int = 0,
-        batch: int = 10_000,
-    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """See :meth:`Reader.iter_embeddings`; all chunks come from one snapshot."""
-        with self.snapshot() as r:
-            yield from r.iter_embeddings(
-                method, model_id, after_id=after_id, since=since, batch=batch
-            )
-
-    # -- shortcuts: writes (one transaction each), the same signatures as Transaction's --
-
-    add_tasks = _write(Transaction.add_tasks)
-    put_embeddings = _write(Transaction.put_embeddings)
-    put_vectors = _write(Transaction.put_vectors)
-    remove_task = _write(Transaction.remove_task)
-    remove_tasks = _write(Transaction.remove_tasks)
-    prune_source = _write(Transaction.prune_source)
-    set_refs = _write(Transaction.set_refs)
-
-    def get_or_create_model(self, identity: ModelLike) -> StoredModel:
-        """See :meth:`Transaction.get_or_create_model` (no lock when it is known)."""
-        with self.snapshot() as r:
-            found = r.find_model(identity)
-        if found is not None:
-            return found
-        with self.transaction() as tx:
-            return tx.get_or_create_model(identity)
+def __dir__() -> list[str]:
+    return sorted(__all__)

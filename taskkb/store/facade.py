@@ -1,39 +1,6 @@
-"""The persistent store: tasks, embeddings, models and sub-tree references in SQL.
+"""The :class:`Store` facade and :func:`open_store`, with every public name of the store
+package; ``taskkb.store`` re-exports them on first use (see its docstring)."""
 
-Any SQLAlchemy URL works; the default is one SQLite file (see :func:`resolve_url`). The schema
-is owned by the Alembic migrations shipped as ``taskkb.migrations`` (top-level ``migrations/``
-in a checkout); :func:`open_store` applies them on first use and :func:`upgrade` on demand.
-
-The store is thin: it keeps what the knowledge base computes (trees as canonical JSON, vectors
-as float32 bytes) and knows nothing about embedding. Written with SQLAlchemy Core rather than
-the ORM because everything here moves in batches (``executemany``, keyset pages of blobs
-read straight into numpy); an identity map and unit of work would only add per-row cost, and
-the public API is plain frozen dataclasses either way.
-
-Content is stored once (``tasks.content_hash`` is unique); ``task_sources`` records every
-(file, tree ID) that holds it. Re-reading a file whose tree changed moves that key to the new
-content; the old task is updated in place, or deleted, only when nothing else holds it.
-
-Catching up (for an index): ``iter_embeddings(..., since=rev)`` gives every vector written
-after revision ``rev`` (new tasks, and tasks whose vectors were replaced), and
-``removed_since(rev)`` every task whose vectors were dropped (removed, or content replaced).
-Remove the latter and the ids of the former, then add the former.
-
-Writers. Every write runs in a :meth:`Store.transaction`, which first takes the store's
-writer lock and bumps the one-row ``meta.revision`` counter (``BEGIN IMMEDIATE`` on SQLite,
-the ``meta`` row lock on other databases), so concurrent writers are serialised and each
-write sees the others' committed rows. A transaction that changed nothing is rolled back, so
-the revision counts only real changes. Rows written by a transaction carry its revision in
-``seq`` (embeddings, removals), so comparing :meth:`Store.revision` with an index manifest's is
-the one cheap query that tells whether any process wrote since.
-
-The package, by responsibility: :mod:`~taskkb.store.schema` (tables, ``SCHEMA_HEAD``),
-:mod:`~taskkb.store.records` (the dataclasses), :mod:`~taskkb.store.engine` (URLs, engines,
-migrations), :mod:`~taskkb.store.sql` (shared SQL helpers), :mod:`~taskkb.store.reads`
-(:class:`Reader`), :mod:`~taskkb.store.writes` (:class:`Transaction`); this module holds
-:class:`Store` and :func:`open_store` and re-exports the rest, so ``from taskkb.store import X``
-works for every name.
-"""
 
 from __future__ import annotations
 
@@ -253,6 +220,8 @@ class Store:
                 ).scalar_one()
                 tx = Transaction(conn, int(seq))
                 yield tx
+                if tx.dirty:
+                    tx.collect_sources()
             except BaseException:
                 trans.rollback()
                 raise
@@ -277,6 +246,7 @@ class Store:
     models = _read(Reader.models)
     embedding_stats = _read(Reader.embedding_stats)
     max_embedding_id = _read(Reader.max_embedding_id)
+    source_stats = _read(Reader.source_stats)
     get_embeddings = _read(Reader.get_embeddings)
     removed_since = _read(Reader.removed_since)
     refs_of = _read(Reader.refs_of)

@@ -10,6 +10,7 @@ from sqlalchemy import bindparam
 from sqlalchemy.engine import Connection
 
 from taskkb.errors import TaskKBError
+from taskkb.store.packing import unpack
 from taskkb.store.records import (
     STDIN_SOURCE,
     EmbeddingStats,
@@ -23,6 +24,7 @@ from taskkb.store.schema import (
     meta,
     models,
     removals,
+    sources,
     subtree_refs,
     task_sources,
     tasks,
@@ -40,12 +42,20 @@ _TASK_COLUMNS = (
     tasks.c.category,
     tasks.c.tags,
     tasks.c.meta,
-    tasks.c.canonical_json,
-    tasks.c.source_xml,
+    tasks.c.tree_json,
+    sources.c.data.label("source_data"),
     tasks.c.content_hash,
     tasks.c.created_at,
     tasks.c.updated_at,
 )
+
+
+_TASKS_WITH_SOURCES = tasks.outerjoin(sources, tasks.c.source_id == sources.c.id)
+
+
+def _select_tasks() -> sa.Select[Any]:
+    """Whole task rows, with their source text."""
+    return sa.select(*_TASK_COLUMNS).select_from(_TASKS_WITH_SOURCES)
 
 
 _SUMMARY_COLUMNS = (tasks.c.id, tasks.c.tree_id, tasks.c.category, tasks.c.source,
@@ -64,8 +74,8 @@ def _task(row: Any) -> StoredTask:
         category=row.category,
         tags=tuple(row.tags or ()),
         meta=dict(row.meta or {}),
-        canonical_json=row.canonical_json,
-        source_xml=row.source_xml,
+        canonical_json=unpack(row.tree_json),
+        source_xml=None if row.source_data is None else unpack(row.source_data),
         content_hash=row.content_hash,
         created_at=_aware(row.created_at),
         updated_at=_aware(row.updated_at),
@@ -103,7 +113,7 @@ class Reader:
 
     def get_task(self, task_id: int) -> StoredTask | None:
         """One task by id, or None."""
-        row = self._conn.execute(sa.select(*_TASK_COLUMNS).where(tasks.c.id == task_id)).first()
+        row = self._conn.execute(_select_tasks().where(tasks.c.id == task_id)).first()
         return _task(row) if row is not None else None
 
     def get_tasks(self, task_ids: Sequence[int]) -> list[StoredTask]:
@@ -111,7 +121,7 @@ class Reader:
         found: dict[int, StoredTask] = {}
         unique = list(dict.fromkeys(int(i) for i in task_ids))
         for chunk in _chunks(unique):
-            q = sa.select(*_TASK_COLUMNS).where(_in(self._conn, tasks.c.id, chunk))
+            q = _select_tasks().where(_in(self._conn, tasks.c.id, chunk))
             found.update((r.id, _task(r)) for r in self._conn.execute(q))
         return [found[i] for i in unique if i in found]
 
@@ -147,7 +157,7 @@ class Reader:
     ) -> list[StoredTask]:
         """Tasks matching every given field, by id (``source``: a file holding the tree,
         or ``"-"`` for trees read from standard input)."""
-        q = sa.select(*_TASK_COLUMNS).order_by(tasks.c.id)
+        q = _select_tasks().order_by(tasks.c.id)
         if tree_id is not None:
             q = q.where(tasks.c.tree_id == tree_id)
         if category is not None:
@@ -278,13 +288,17 @@ class Reader:
         self, task_ids: Sequence[int] | None = None, *, after_id: int = 0, batch: int = 2_000
     ) -> Iterator[list[tuple[int, str, str, str | None, bool]]]:
         """``(id, tree_id, canonical_json, source_xml, is_main)`` pages in id order, for the
-        lexical index: every task, or only ``task_ids``. Nothing else is fetched."""
+        lexical index: every task, or only ``task_ids``. Nothing else is fetched, and each
+        source text of a page is read and unpacked once (the tasks of one file share it:
+        the same ``str``)."""
         t = tasks.c
-        cols = (t.id, t.tree_id, t.canonical_json, t.source_xml, t.meta)
+        cols = (t.id, t.tree_id, t.tree_json, t.source_id, t.meta)
 
         def rows(q: Any) -> list[tuple[int, str, str, str | None, bool]]:
-            return [(r[0], r[1], r[2], r[3], bool((r[4] or {}).get("main", False)))
-                    for r in self._conn.execute(q)]
+            got = self._conn.execute(q).all()
+            texts = self._source_texts({r[3] for r in got if r[3] is not None})
+            return [(r[0], r[1], unpack(r[2]), texts.get(r[3]),
+                     bool((r[4] or {}).get("main", False))) for r in got]
 
         if task_ids is not None:
             wanted = sorted({int(i) for i in task_ids})
@@ -301,6 +315,24 @@ class Reader:
             last = page[-1][0]
             if len(page) < batch:
                 return
+
+    def _source_texts(self, source_ids: Collection[int]) -> dict[int, str]:
+        """Source texts by id, each unpacked once."""
+        found: dict[int, str] = {}
+        s = sources.c
+        for chunk in _chunks(sorted(source_ids)):
+            q = sa.select(s.id, s.data).where(_in(self._conn, s.id, chunk))
+            found.update((int(i), unpack(d)) for i, d in self._conn.execute(q))
+        return found
+
+    def source_stats(self) -> tuple[int, int, int]:
+        """``(sources, their text bytes, their stored bytes)``: what keeping one copy of
+        each file costs."""
+        s = sources.c
+        row = self._conn.execute(sa.select(
+            sa.func.count(), sa.func.coalesce(sa.func.sum(s.size), 0),
+            sa.func.coalesce(sa.func.sum(sa.func.length(s.data)), 0))).one()
+        return int(row[0]), int(row[1]), int(row[2])
 
     def written_since(self, revision: int) -> np.ndarray:
         """Ids of tasks that got vectors (of any method) after ``revision``: new tasks and

@@ -18,11 +18,10 @@ from sqlalchemy import (
     MetaData,
     String,
     Table,
-    Text,
     UniqueConstraint,
 )
 
-SCHEMA_HEAD = "0001"
+SCHEMA_HEAD = "0002"
 """The newest migration this code knows; an up-to-date store is opened without Alembic."""
 
 NAMING_CONVENTION = {
@@ -55,6 +54,21 @@ models = Table(
     UniqueConstraint("name", "dim", "checksum"),
 )
 
+sources = Table(
+    "sources",
+    metadata,
+    Column("id", Integer, primary_key=True),
+    Column("hash", String(64), nullable=False),
+    Column("size", Integer, nullable=False),
+    Column("data", LargeBinary, nullable=False),
+    UniqueConstraint("hash"),
+    sqlite_autoincrement=True,
+)
+"""Source texts, one row per distinct content: ``hash`` is the SHA-256 (hex) of the UTF-8
+text, ``size`` its length in bytes, ``data`` the text compressed (:mod:`taskkb.store.packing`).
+Every task read from a file refers to that file's row; a row nothing refers to is deleted by
+the transaction that let it go."""
+
 tasks = Table(
     "tasks",
     metadata,
@@ -64,8 +78,8 @@ tasks = Table(
     Column("category", String, nullable=True),
     Column("tags", JSON, nullable=False),
     Column("meta", JSON, nullable=False),
-    Column("canonical_json", Text, nullable=False),
-    Column("source_xml", Text, nullable=True),
+    Column("tree_json", LargeBinary, nullable=False),
+    Column("source_id", Integer, ForeignKey("sources.id"), nullable=True),
     Column("content_hash", String(64), nullable=False),
     Column("from_stdin", Boolean, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
@@ -74,8 +88,12 @@ tasks = Table(
     Index(None, "tree_id"),
     Index(None, "category"),
     Index(None, "source", "tree_id"),
+    Index(None, "source_id"),
     sqlite_autoincrement=True,  # ids are index ids: never reuse one
 )
+"""``tree_json`` is :meth:`taskkb.tree.Tree.canonical_json` compressed (it holds sub-trees
+linked from other files, so it cannot be rebuilt from the task's source alone);
+``source_id`` is the text it was read from (None when there is none)."""
 
 task_sources = Table(
     "task_sources",

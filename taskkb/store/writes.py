@@ -11,6 +11,7 @@ import sqlalchemy as sa
 from sqlalchemy import bindparam
 from sqlalchemy.engine import Connection
 
+from taskkb.store.packing import pack, text_hash
 from taskkb.store.reads import Reader
 from taskkb.store.records import (
     STDIN_SOURCE,
@@ -21,7 +22,15 @@ from taskkb.store.records import (
     StoredModel,
     TaskRecord,
 )
-from taskkb.store.schema import embeddings, models, removals, subtree_refs, task_sources, tasks
+from taskkb.store.schema import (
+    embeddings,
+    models,
+    removals,
+    sources,
+    subtree_refs,
+    task_sources,
+    tasks,
+)
 from taskkb.store.sql import _chunks, _in, _insert_rows, _utcnow
 
 if TYPE_CHECKING:
@@ -29,6 +38,7 @@ if TYPE_CHECKING:
 
 
 Key = tuple[str, str]  # (source file, tree ID)
+_SOURCE_TEXT = "~source_text"  # a planned row's source text, until it becomes a source_id
 
 
 @dataclass(eq=False)
@@ -72,6 +82,7 @@ class Transaction(Reader):
         self.seq = seq
         self.dirty = False
         self._model_dims: dict[int, int] = {}
+        self._released: set[int] = set()  # source ids that tasks stopped referring to
 
     def get_or_create_model(self, identity: ModelLike) -> StoredModel:
         """The model's row, recorded now if it is new."""
@@ -178,8 +189,8 @@ class Transaction(Reader):
             "category": rec.category,
             "tags": list(rec.tags),
             "meta": dict(rec.meta),
-            "canonical_json": rec.canonical_json,
-            "source_xml": rec.source_xml,
+            "tree_json": pack(rec.canonical_json),
+            _SOURCE_TEXT: rec.source_xml,
             "content_hash": rec.content_hash,
             "updated_at": now,
         }
@@ -252,6 +263,8 @@ class Transaction(Reader):
             holders = {src for src, _ in slot.occs} | ({STDIN_SOURCE} if slot.stdin else set())
             if slot.values["source"] not in holders:
                 slot.values["source"] = slot.source = min(holders)
+        self._intern_sources([slot.values for slot in [*live, *updated.values()]
+                              if slot.values is not None])
         if updated:
             self._update_in_place(updated)
         for slot in live:
@@ -288,10 +301,65 @@ class Transaction(Reader):
         if stale or moved or dropped or updated or live or stdin_ids:
             self.dirty = True
 
+    def _intern_sources(self, rows: Sequence[dict[str, Any]]) -> None:
+        """Replace each planned row's source text by the id of its ``sources`` row, storing
+        the texts not stored yet (each distinct text hashed and compressed once: the trees
+        of one file share its text)."""
+        s = sources.c
+        ids: dict[str, int | None] = {}  # hash -> id
+        hash_of: dict[int, str] = {}  # id(text) -> hash: a file's trees share one str
+        texts: dict[str, str] = {}
+        for row in rows:
+            text = row.get(_SOURCE_TEXT)
+            if text is None:
+                continue
+            h = hash_of.get(id(text))
+            if h is None:
+                h = hash_of[id(text)] = text_hash(text)
+                texts.setdefault(h, text)
+            ids[h] = None
+        if ids:
+            wanted = list(ids)
+            for chunk in _chunks(wanted):
+                q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
+                ids.update((h, int(i)) for h, i in self._conn.execute(q))
+            missing = [h for h in wanted if ids[h] is None]
+            if missing:
+                _insert_rows(self._conn, sources, [
+                    {"hash": h, "size": len(texts[h].encode("utf-8")), "data": pack(texts[h])}
+                    for h in missing
+                ])
+                for chunk in _chunks(missing):
+                    q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
+                    ids.update((h, int(i)) for h, i in self._conn.execute(q))
+        for row in rows:
+            if _SOURCE_TEXT in row:
+                text = row.pop(_SOURCE_TEXT)
+                row["source_id"] = None if text is None else ids[hash_of[id(text)]]
+
+    def collect_sources(self) -> int:
+        """Delete the source texts that this transaction's changes left without a task;
+        returns how many. Run by :meth:`Store.transaction` before it commits."""
+        released = sorted(self._released)
+        self._released.clear()
+        gone = 0
+        s = sources.c
+        for chunk in _chunks(released):
+            unused = (
+                sa.delete(sources)
+                .where(_in(self._conn, s.id, chunk))
+                .where(~sa.exists().where(tasks.c.source_id == s.id))
+            )
+            gone += self._conn.execute(unused).rowcount or 0
+        return gone
+
     def _update_in_place(self, updated: dict[int, _Slot]) -> None:
         """New content for existing rows; their vectors and references go."""
         t = tasks.c
         ids = list(updated)
+        for chunk in _chunks(ids):
+            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
+            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
         # Park the rows' hashes first: one batch may move a hash from one row to another.
         self._conn.execute(
             sa.update(tasks).where(t.id == bindparam("b_id")).values(
@@ -362,7 +430,7 @@ class Transaction(Reader):
         self._conn.execute(
             sa.update(tasks)
             .where(t.id == task_id)
-            .values(canonical_json=canonical_json, content_hash=content_hash,
+            .values(tree_json=pack(canonical_json), content_hash=content_hash,
                     updated_at=_utcnow())
         )
         self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id == task_id))
@@ -382,9 +450,13 @@ class Transaction(Reader):
         ids that were there."""
         gone: list[int] = []
         unique = list(dict.fromkeys(int(i) for i in task_ids))
+        t = tasks.c
         for chunk in _chunks(unique):
-            q = sa.delete(tasks).where(_in(self._conn, tasks.c.id, chunk)).returning(tasks.c.id)
-            gone.extend(int(i) for i in self._conn.execute(q).scalars())
+            q = sa.delete(tasks).where(_in(self._conn, t.id, chunk)).returning(t.id, t.source_id)
+            for task_id, source_id in self._conn.execute(q):
+                gone.append(int(task_id))
+                if source_id is not None:
+                    self._released.add(int(source_id))
         if gone:
             self._log_removals(gone)
             self.dirty = True
