@@ -10,7 +10,7 @@ const $ = (id) => document.getElementById(id);
 function el(tag, attrs, ...children) {
   const node = document.createElement(tag);
   setAttrs(node, attrs);
-  for (const c of children.flat()) {
+  for (const c of children.flat(Infinity)) {
     if (c !== null && c !== undefined && c !== false) {
       node.append(c instanceof Node ? c : String(c));
     }
@@ -23,7 +23,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 function svg(tag, attrs, ...children) {
   const node = document.createElementNS(SVG_NS, tag);
   setAttrs(node, attrs);
-  for (const c of children.flat()) {
+  for (const c of children.flat(Infinity)) {
     if (c !== null && c !== undefined && c !== false) {
       node.append(c instanceof Node ? c : String(c));
     }
@@ -40,7 +40,7 @@ function setAttrs(node, attrs) {
 }
 
 function show(container, ...children) {
-  container.replaceChildren(...children.flat());
+  container.replaceChildren(...children.flat(Infinity));
 }
 
 function fmt(x, digits = 3) {
@@ -498,8 +498,12 @@ async function drawMap(method) {
     const ys = pts.map((p) => p.y);
     const [x0, x1] = [Math.min(...xs), Math.max(...xs)];
     const [y0, y1] = [Math.min(...ys), Math.max(...ys)];
-    const sx = (x) => M + ((x - x0) / ((x1 - x0) || 1)) * (W - 2 * M);
-    const sy = (y) => H - M - ((y - y0) / ((y1 - y0) || 1)) * (H - 2 * M);
+    // One scale for both axes (PCA distances stay true), the cloud centred.
+    const scale = Math.min((W - 2 * M) / ((x1 - x0) || 1), (H - 2 * M) / ((y1 - y0) || 1));
+    const cx = (W - (x1 - x0) * scale) / 2;
+    const cy = (H - (y1 - y0) * scale) / 2;
+    const sx = (x) => cx + (x - x0) * scale;
+    const sy = (y) => H - cy - (y - y0) * scale;
     const focusable = pts.length <= 300; // past that, Tab would cross every point
     const dots = pts.map((p) => svg("a", {
       href: `#task/${p.id}`, class: "pt", "data-task": p.id,
