@@ -337,6 +337,17 @@ def test_task_diagram_matches_the_tree(page: WebDriver, server: str) -> None:
     assert source.strip() == _get_text(f"{server}/api/tasks/{task_id}/source").strip()
 
 
+def test_similar_to_a_stored_task(page: WebDriver, kb_path: Path) -> None:
+    """A task's "Find similar tasks" button answers as ``taskkb similar --id``."""
+    page.get(page.current_url.split("#")[0] + "#task/5")
+    _wait(page, lambda d: d.find_elements(By.ID, "task-title"))
+    page.find_element(By.XPATH, "//button[text()='Find similar tasks']").click()
+    rows = _results(page, "task 5")
+    cli = _cli(kb_path, "similar", "--id", "5", "-k", "10")
+    assert _ids(rows) == [r["id"] for r in cli]
+    assert 5 not in _ids(rows)
+
+
 def test_diagram_of_a_deeper_tree(page: WebDriver, server: str) -> None:
     """The biggest stored tree: every node drawn, children below their parent."""
     tasks = _get_json(f"{server}/api/tasks?limit=100")["tasks"]

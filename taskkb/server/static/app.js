@@ -578,7 +578,10 @@ function wire() {
     const tree = $("tree-id").value.trim();
     runQuery({ kind: "file", file, tree: tree || undefined, label: `file ${file.name}` });
   };
-  fileInput.addEventListener("change", () => uploadFile(fileInput.files[0]));
+  fileInput.addEventListener("change", () => {
+    uploadFile(fileInput.files[0]);
+    fileInput.value = ""; // choosing the same file again searches again
+  });
   const drop = $("drop");
   for (const ev of ["dragenter", "dragover"]) {
     drop.addEventListener(ev, (e) => { e.preventDefault(); drop.classList.add("over"); });
