@@ -426,6 +426,7 @@ def test_a_write_without_the_token_is_refused(page: WebDriver, server: str,
         if token:
             page.find_element(By.ID, "token").send_keys(token)
         page.find_element(By.ID, "ing-files").send_keys(str(tree))
+        page.execute_script("arguments[0].replaceChildren()", view)  # no stale answer
         page.find_element(By.CSS_SELECTOR, "#ingest-form button").click()
         err = _wait(page, lambda d: view.find_elements(By.CSS_SELECTOR, ".error"))[0]
         assert err.get_attribute("data-status") in ("401", "403"), err.text
