@@ -147,6 +147,8 @@ def test_upgrade_of_the_0001_sqlite_fixture_is_lossless(tmp_path: Path) -> None:
     result = upgrade(str(db))
     assert (result.before, result.after) == ("0001", SCHEMA_HEAD)
     _check_sqlite_file(db)
+    # One copy per file, compressed, and the copied table's old pages given back (VACUUM).
+    assert db.stat().st_size < FIXTURE.stat().st_size
     engine = sa.create_engine(f"sqlite:///{db}")
     try:
         assert _rows_0002(engine) == before

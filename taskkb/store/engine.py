@@ -241,7 +241,14 @@ def upgrade(db: str | os.PathLike[str] | None = None) -> UpgradeResult:
     url = resolve_url(db)
     engine = make_engine(url)
     try:
-        return _migrate(engine, url)
+        result = _migrate(engine, url)
+        if result.before is not None and result.before != result.after and (
+                engine.dialect.name == "sqlite"):
+            # A migration that copied tables leaves their old pages free in the file; VACUUM
+            # gives them back (atomic: a kill during it leaves the upgraded file as it was).
+            with engine.connect() as conn:
+                conn.connection.driver_connection.execute("VACUUM")
+        return result
     except sa.exc.SQLAlchemyError as exc:
         raise _wrap_db_error(exc, url) from None
     finally:
