@@ -614,3 +614,43 @@ def test_kill_9_during_uploads_loses_no_acknowledged_upload(tmp_path: Path) -> N
     assert stored <= set(range(sent))
     trees = {t["tree_id"] for t in tasks["tasks"]}
     assert trees == {f"Gen{n}" for n in stored}
+
+
+def test_concurrent_reads_during_writes_all_succeed(writable: tuple[TestClient, str]) -> None:
+    """Queries from several threads while another thread ingests and removes: every
+    request answers 200, and the last answer reflects every write."""
+    c, _ = writable
+    c.post("/api/ingest", headers=AUTH, files={"files": ("seed.xml", tree_xml(0).encode())})
+    statuses: list[int] = []
+    lock = threading.Lock()
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            for body in ({"text": "grasp part", "k": 5}, {"id": 1, "k": 3, "method": "word"},
+                         {"text": "place object", "method": "lexical"}):
+                r = c.post("/api/similar", json=body)
+                with lock:
+                    statuses.append(r.status_code)
+
+    readers = [threading.Thread(target=read) for _ in range(4)]
+    for t in readers:
+        t.start()
+    try:
+        for n in range(1, 25):
+            r = c.post("/api/ingest", headers=AUTH,
+                       files={"files": (f"c{n}.xml", tree_xml(n).encode())})
+            assert r.status_code == 200 and r.json()["added"] == 1
+            if n % 6 == 0:
+                victim = c.get("/api/tasks", params={"q": f"c{n - 1}.xml"}).json()["tasks"][0]
+                assert c.delete(f"/api/tasks/{victim['id']}", headers=AUTH).status_code == 200
+    finally:
+        done.set()
+        for t in readers:
+            t.join(60)
+    assert statuses and set(statuses) == {200}
+    listed = c.get("/api/tasks", params={"limit": 1000}).json()
+    assert listed["total"] == 25 - 4
+    hits = c.post("/api/similar", json={"text": "grasp part", "k": 50,
+                                        "method": "lexical"}).json()["results"]
+    assert {h["id"] for h in hits} == {t["id"] for t in listed["tasks"]}

@@ -15,7 +15,9 @@ What is not thread-safe is catching an index up: a FAISS index is changed in pla
 * when the revision moved (this process or another one wrote), the first request that sees
   it catches up (one at a time): the lexical indexes first, built as new objects while
   other requests go on with the old ones, then the FAISS indexes in place under the
-  *exclusive* side of the lock (milliseconds for a small change), and the pins move;
+  *exclusive* side of the lock (milliseconds for a small change), and the pins move. A
+  request that waited for that catch-up goes on as soon as the pins reach the revision it
+  saw (what committed before it began), without waiting for writes that came later;
 * writes (ingest, remove) are serialised by a mutex of their own (the store serialises
   writers across processes anyway) and run without the index lock: their own index
   catch-up is turned off, and the writer catches the indexes up once, as above, before
@@ -159,6 +161,8 @@ class ServedKB:
         """Load the models and indexes a first query needs, before serving."""
         if self.kb.count() == 0:
             lexical = False
+        for name in methods:  # the model itself (a word method loads its vectors lazily)
+            self.kb.method(name).embed_text(["warm up"])
         self.catch_up(methods, lexical)
 
     def index_revisions(self) -> dict[str, int]:
@@ -173,12 +177,15 @@ class ServedKB:
         """Bring the pinned indexes (and those named) up to the store's revision."""
         wanted = set(dense) | set(self.kb.pinned_dense)
         lexical = lexical or self._lexical_wanted
-        if self._current(self.kb.store.revision(), wanted, lexical):
+        seen = self.kb.store.revision()
+        if self._current(seen, wanted, lexical):
             return
-        with self._catching:  # one at a time; who waited may find the work done
-            revision = self.kb.store.revision()
-            if self._current(revision, wanted, lexical):
+        with self._catching:  # one at a time
+            # Whoever caught up while this request waited may have covered what it saw:
+            # then it need not wait for later writes too (they began after it did).
+            if self._current(seen, wanted, lexical):
                 return
+            revision = self.kb.store.revision()
             fresh_lexical: dict[str, LexicalIndex] = {}
             if lexical:
                 from taskkb.fields import PROFILES
@@ -193,7 +200,7 @@ class ServedKB:
                 self.revision = revision
 
     def _current(self, revision: int, wanted: set[str], lexical: bool) -> bool:
-        return (revision == self.revision and wanted <= set(self.kb.pinned_dense)
+        return (self.revision >= revision and wanted <= set(self.kb.pinned_dense)
                 and (not lexical or bool(self.kb.pinned_lexical)))
 
     def read(self, fn: Callable[[KnowledgeBase], _T], *, dense: Iterable[str] = (),
