@@ -29,7 +29,8 @@ from taskkb.similarity import angular_from_cosine
 IndexKind = Literal["flat", "hnsw"]
 BATCH_FOR_THREADS = 64  # queries at once from which FAISS may use every core
 DEFAULT_THREADS = os.cpu_count() or 1
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: a flat index's file holds its unit vectors, not a FAISS blob
+RESCORE_MARGIN = 16  # candidates beyond k re-scored exactly, so near-ties cut alike
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,53 @@ def normalized(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(x / safe[:, None]), norms
 
 
-class VectorIndex:
+def exact_hits(ids: np.ndarray, unit_rows: np.ndarray, query: np.ndarray, k: int) -> Hits:
+    """The best ``k`` of some candidates, re-scored exactly: the float64 cosine of their
+    stored (float32) unit vectors with the (float32) unit query, best first, ties by lower
+    id. FAISS's float32 scores only choose the candidates; every path that searches (the
+    index, the memory-mapped file of :class:`FlatVectors`) orders them by these, so they
+    agree to the last bit."""
+    ids = np.asarray(ids, dtype=np.int64)
+    rows = np.asarray(unit_rows, dtype=np.float64)
+    q = np.asarray(query, dtype=np.float64)
+    # Normalised again in float64: a float32 unit vector's length is 1 only to ~1e-7, and
+    # Eq. (4) near cos = 1 magnifies that to ~1e-4 (a task would not be 1.0 like itself).
+    norms = np.linalg.norm(rows, axis=1) * float(np.linalg.norm(q))
+    cos = (rows @ q) / np.where(norms > 0, norms, 1.0)
+    order = np.lexsort((ids, -cos))[:k]
+    return Hits(ids[order], np.clip(cos[order], -1.0, 1.0))
+
+
+class _IdTable:
+    """Sorted task ids with their original norms (shared by both kinds of index object)."""
+
+    _ids: np.ndarray
+    _norms: np.ndarray
+
+    def __contains__(self, task_id: object) -> bool:
+        if not isinstance(task_id, int | np.integer):
+            return False
+        at = int(np.searchsorted(self._ids, task_id))
+        return at < len(self._ids) and int(self._ids[at]) == task_id
+
+    def norm_of(self, ids: np.ndarray) -> np.ndarray:
+        """The original (pre-normalisation) norms of ids."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self._ids) == 0 or len(ids) == 0:
+            return np.zeros(len(ids), dtype=np.float64)
+        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
+        return np.where(self._ids[at] == ids, self._norms[at], 0.0)
+
+    def contains(self, ids: np.ndarray) -> np.ndarray:
+        """For each id, whether the index holds it (vectorised ``in``)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(self._ids) == 0:
+            return np.zeros(len(ids), dtype=bool)
+        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
+        return self._ids[at] == ids
+
+
+class VectorIndex(_IdTable):
     """A FAISS index over unit vectors with database ids, plus each id's original norm."""
 
     def __init__(
@@ -97,12 +144,6 @@ class VectorIndex:
     def __len__(self) -> int:
         return int(self._faiss.ntotal)
 
-    def __contains__(self, task_id: object) -> bool:
-        if not isinstance(task_id, int | np.integer):
-            return False
-        at = int(np.searchsorted(self._ids, task_id))
-        return at < len(self._ids) and int(self._ids[at]) == task_id
-
     def add(self, ids: np.ndarray, vectors: np.ndarray) -> None:
         """Add vectors under database ids (ids new to the index)."""
         if len(ids) == 0:
@@ -128,22 +169,6 @@ class VectorIndex:
             keep = ~np.isin(self._ids, wanted)
             self._ids, self._norms = self._ids[keep], self._norms[keep]
         return True
-
-    def norm_of(self, ids: np.ndarray) -> np.ndarray:
-        """The original (pre-normalisation) norms of ids."""
-        ids = np.asarray(ids, dtype=np.int64)
-        if len(self._ids) == 0 or len(ids) == 0:
-            return np.zeros(len(ids), dtype=np.float64)
-        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
-        return np.where(self._ids[at] == ids, self._norms[at], 0.0)
-
-    def contains(self, ids: np.ndarray) -> np.ndarray:
-        """For each id, whether the index holds it (vectorised ``in``)."""
-        ids = np.asarray(ids, dtype=np.int64)
-        if len(self._ids) == 0:
-            return np.zeros(len(ids), dtype=bool)
-        at = np.minimum(np.searchsorted(self._ids, ids), len(self._ids) - 1)
-        return self._ids[at] == ids
 
     def unit_vectors(self, ids: np.ndarray) -> np.ndarray:
         """The stored (unit) vectors of ids that are in the index, ``(n, dim)`` float64."""
@@ -175,7 +200,7 @@ class VectorIndex:
         if total == 0 or k <= 0:
             empty = Hits(np.zeros(0, np.int64), np.zeros(0))
             return [empty for _ in range(unit.shape[0])]
-        want = min(len(self), k + len(banned))
+        want = min(len(self), k + len(banned) + RESCORE_MARGIN)
         params = None
         if allow is not None:
             selector = faiss.IDSelectorBatch(np.ascontiguousarray(allow, dtype=np.int64))
@@ -187,13 +212,13 @@ class VectorIndex:
         # A few queries run faster on one thread: OpenMP's start-up and the second core
         # (often a hyper-thread) cost more than they bring (bench/bench_query.py).
         faiss.omp_set_num_threads(1 if unit.shape[0] < BATCH_FOR_THREADS else DEFAULT_THREADS)
-        cos, ids = self._faiss.search(unit, want, params=params)
+        _, ids = self._faiss.search(unit, want, params=params)  # candidates only
         out = []
-        for row_cos, row_ids in zip(cos, ids, strict=True):
-            keep = [(i, c) for i, c in zip(row_ids.tolist(), row_cos.tolist(), strict=True)
-                    if i != -1 and i not in banned][:k]
-            out.append(Hits(np.array([i for i, _ in keep], dtype=np.int64),
-                            np.clip(np.array([c for _, c in keep], dtype=np.float64), -1, 1)))
+        for query, row_ids in zip(unit, ids, strict=True):
+            keep = np.array([i for i in row_ids.tolist() if i != -1 and i not in banned],
+                            dtype=np.int64)
+            rows = self._faiss.reconstruct_batch(keep) if len(keep) else np.zeros((0, self.dim))
+            out.append(exact_hits(keep, rows, query, k))
         return out
 
     def _ef_search(self) -> int:
@@ -221,16 +246,22 @@ class VectorIndex:
         path.parent.mkdir(parents=True, exist_ok=True)
         ids = self._ids.astype("<i8")
         norms = self._norms.astype("<f8")
+        if self.kind == "flat":  # the unit vectors in id order: memory-mappable, no FAISS
+            body = (np.asarray(self._faiss.reconstruct_batch(self._ids), dtype="<f4")
+                    if len(ids) else np.zeros((0, self.dim), dtype="<f4")).tobytes()
+        else:
+            body = faiss.serialize_index(self._faiss).tobytes()
         head = json.dumps(asdict(manifest)).encode()
+        head += b" " * (-(len(_MAGIC) + 16 + len(head)) % 64)  # arrays start aligned
         parts = [
             _MAGIC,
             np.array([len(head), len(ids)], dtype="<i8").tobytes(),
             head,
             ids.tobytes(),
             norms.tobytes(),
-            faiss.serialize_index(self._faiss).tobytes(),
+            body,
         ]
-        _atomic_write(path, b"".join(parts))
+        _atomic_write(path, parts)
 
     @classmethod
     def load(cls, path: Path) -> tuple[VectorIndex, Manifest]:
@@ -252,7 +283,15 @@ class VectorIndex:
             at += 8 * n
             if len(ids) != n or len(norms) != n:
                 raise ValueError("truncated")
-            index = faiss.deserialize_index(np.frombuffer(raw, dtype=np.uint8, offset=at))
+            if manifest.kind == "flat":
+                if len(raw) != at + 4 * n * manifest.dim:
+                    raise ValueError("truncated")
+                unit = np.frombuffer(raw, dtype="<f4", offset=at).reshape(n, manifest.dim)
+                index = faiss.IndexIDMap2(faiss.IndexFlatIP(manifest.dim))
+                if n:
+                    index.add_with_ids(np.ascontiguousarray(unit, dtype=np.float32), ids)
+            else:
+                index = faiss.deserialize_index(np.frombuffer(raw, dtype=np.uint8, offset=at))
         except (OSError, ValueError, TypeError, KeyError, RuntimeError) as exc:
             raise ValueError(f"unreadable index {path}: {exc}") from None
         if manifest.version != MANIFEST_VERSION:
@@ -271,7 +310,7 @@ class VectorIndex:
         return self, manifest
 
 
-_MAGIC = b"TASKKB-INDEX-1\n"
+_MAGIC = b"TASKKB-INDEX-2\n"
 
 
 def _atomic_write(path: Path, data: bytes | Iterable[bytes | memoryview]) -> None:
@@ -288,3 +327,79 @@ def _atomic_write(path: Path, data: bytes | Iterable[bytes | memoryview]) -> Non
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+class FlatVectors(_IdTable):
+    """A saved flat index read without FAISS: its file memory-mapped, searched with numpy.
+
+    For a one-shot query (``taskkb similar --id``) this skips importing FAISS and copying
+    the index into it; the answers are those of :class:`VectorIndex` (both order their
+    candidates by :func:`exact_hits`; a test compares them).
+    """
+
+    kind: IndexKind = "flat"
+
+    def __init__(self, ids: np.ndarray, norms: np.ndarray, unit: np.ndarray) -> None:
+        self._ids, self._norms, self._unit = ids, norms, unit
+        self.dim = int(unit.shape[1])
+        self.max_id = int(ids[-1]) if len(ids) else 0
+
+    @classmethod
+    def open(cls, path: Path) -> tuple[FlatVectors, Manifest]:
+        """Map a flat index file written by :meth:`VectorIndex.save`; ValueError when it is
+        not one, or anything is off."""
+        import mmap
+
+        try:
+            with open(path, "rb") as fh:
+                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+            if mapped[: len(_MAGIC)] != _MAGIC:
+                raise ValueError("not a taskkb index file")
+            at = len(_MAGIC)
+            head_len, n = (int(x) for x in np.frombuffer(mapped, "<i8", 2, at))
+            at += 16
+            manifest = Manifest(**json.loads(mapped[at : at + head_len]))
+            at += head_len
+            if manifest.version != MANIFEST_VERSION or manifest.kind != "flat":
+                raise ValueError("not a flat index of this version")
+            if n != manifest.count or len(mapped) != at + n * (16 + 4 * manifest.dim):
+                raise ValueError("truncated")
+            ids = np.frombuffer(mapped, "<i8", n, at)
+            norms = np.frombuffer(mapped, "<f8", n, at + 8 * n)
+            unit = np.frombuffer(mapped, "<f4", n * manifest.dim, at + 16 * n).reshape(
+                n, manifest.dim)
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"unreadable index {path}: {exc}") from None
+        return cls(ids, norms, unit), manifest
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def unit_vectors(self, ids: np.ndarray) -> np.ndarray:
+        """The stored (unit) vectors of ids that are in the index, ``(n, dim)`` float64."""
+        ids = np.asarray(ids, dtype=np.int64)
+        at = np.searchsorted(self._ids, ids[self.contains(ids)])
+        return np.asarray(self._unit[at], dtype=np.float64)
+
+    def search(self, queries: np.ndarray, k: int, exclude: Iterable[int] = (),
+               allow: np.ndarray | None = None) -> list[Hits]:
+        """:meth:`VectorIndex.search`, by a scan of the mapped vectors."""
+        unit, _ = normalized(queries)
+        banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
+        mask = np.ones(len(self._ids), dtype=bool)
+        if len(banned):
+            mask &= ~np.isin(self._ids, banned)
+        if allow is not None:
+            mask &= np.isin(self._ids, allow)
+        rows = np.flatnonzero(mask)
+        out = []
+        for query in unit:
+            if k <= 0 or not len(rows):
+                out.append(Hits(np.zeros(0, np.int64), np.zeros(0)))
+                continue
+            scores = self._unit[rows] @ query if len(rows) < len(mask) else self._unit @ query
+            want = min(len(rows), k + RESCORE_MARGIN)
+            best = np.argpartition(-scores, want - 1)[:want]
+            cand = rows[best]
+            out.append(exact_hits(self._ids[cand], self._unit[cand], query, k))
+        return out

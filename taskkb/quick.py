@@ -3,9 +3,11 @@
 Most of a short query's time is start-up: importing SQLAlchemy alone takes longer than the
 search. When the knowledge base is a SQLite file whose schema is current and whose index
 file is up to date, this module answers with the standard library's ``sqlite3`` (read-only)
-and the saved FAISS index. In every other case it returns ``None`` and the caller takes the
-full path through :class:`taskkb.kb.KnowledgeBase`, which also repairs the index; so the
-two paths always agree (a test compares them).
+and the saved flat index, memory-mapped and scanned with numpy
+(:class:`taskkb.index.FlatVectors`: no FAISS import, no copy of the index). In every other
+case it returns ``None`` and the caller takes the full path through
+:class:`taskkb.kb.KnowledgeBase`, which also repairs the index; so the two paths always
+agree (a test compares them).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ def _answer(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
     import numpy as np
 
     from taskkb.encoders.words import word_model_identity
-    from taskkb.index import VectorIndex
+    from taskkb.index import FlatVectors
     from taskkb.kb import Result, rank_hits
 
     version = con.execute("SELECT version_num FROM alembic_version").fetchone()
@@ -67,10 +69,12 @@ def _answer(con: sqlite3.Connection, path: Path, task_id: int, k: int, measure: 
                         "model_id = ?", (task_id, "word", model_id)).fetchone()
     if found is None:
         return None  # unknown id or no vector: the full path says which, in one line
+    if index_kind != "flat":
+        return None  # an HNSW index needs FAISS: the full path
     file = index_file(index_dir_of(path), "word", identity.name, identity.checksum, index_kind)
     if not file.exists():
         return None
-    index, manifest = VectorIndex.load(file)
+    index, manifest = FlatVectors.open(file)
     model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
     if (manifest.revision, manifest.model, manifest.kind) != (revision, model_key, index_kind):
         return None

@@ -87,3 +87,42 @@ def test_save_load_roundtrip_and_damage(tmp_path: Path, data) -> None:
         with pytest.raises(ValueError):
             VectorIndex.load(path)
     assert not list(tmp_path.glob("*.tmp"))  # atomic writes leave no temporary files
+
+
+def test_the_mapped_file_answers_as_the_faiss_index(tmp_path: Path, data) -> None:
+    """FlatVectors (the file memory-mapped, numpy, no FAISS) against the loaded index: the
+    same ids and bit-identical cosines, with exclusions, an allow list and near-ties."""
+    from taskkb.index import FlatVectors
+
+    ids, vectors = data
+    vectors = vectors.copy()
+    vectors[10] = vectors[11] * 2.0  # same direction: a tie that the id must break
+    index = VectorIndex(16)
+    index.add(ids, vectors)
+    path = tmp_path / "i.faiss"
+    index.save(path, Manifest("flat", "word", "m:16:x", 16, len(index), index.max_id, 7))
+    mapped, manifest = FlatVectors.open(path)
+    assert manifest.revision == 7 and len(mapped) == len(index) == 500
+    rng = np.random.default_rng(3)
+    queries = [*rng.normal(size=(20, 16)), vectors[11]]
+    for q in queries:
+        for kwargs in ({}, {"exclude": [int(ids[0]), int(ids[11])]},
+                       {"allow": ids[::3]}):
+            a = index.search(q, 7, **kwargs)[0]
+            b = mapped.search(q, 7, **kwargs)[0]
+            assert a.ids.tolist() == b.ids.tolist()
+            assert a.cosine.tolist() == b.cosine.tolist()
+            want_ids, want_cos = brute(vectors, ids, q, 50)
+            keep = [(i, c) for i, c in zip(want_ids, want_cos, strict=True)
+                    if i not in kwargs.get("exclude", ())
+                    and ("allow" not in kwargs or i in kwargs["allow"])][:7]
+            assert b.cosine == pytest.approx([c for _, c in keep], abs=1e-6)
+    tie = mapped.search(vectors[11], 2)[0]
+    assert tie.ids.tolist() == [int(ids[10]), int(ids[11])]  # equal cosines: lower id first
+    got = mapped.unit_vectors(ids[[5, 7]])
+    assert np.array_equal(got, index.unit_vectors(ids[[5, 7]]))
+    assert mapped.norm_of(ids[[5]]).tolist() == index.norm_of(ids[[5]]).tolist()
+    with open(path, "r+b") as fh:  # a truncated file is refused, not misread
+        fh.truncate(path.stat().st_size - 4)
+    with pytest.raises(ValueError):
+        FlatVectors.open(path)
