@@ -3,7 +3,7 @@
 Usage::
 
     python bench/bench_shapes.py [--n 20000] [--repeat 2] [--shapes A,B] [--per-file-b 100]
-                                 [--workdir /work/perf11] [--naive-xml file|tree]
+                                 [--workdir /work/perf11] [--naive-xml file|tree] [--keep-db]
 
 Shape A is one tree per file, shape B ``--per-file-b`` (100) trees per file, both written by
 ``bench/generate_trees.py`` (its ``--trees-per-file``; the same seed, so the same N trees).
@@ -11,12 +11,18 @@ For each shape, ``--repeat`` times, alternating which goes first: ``taskkb --db 
 and ``python bench/naive_peer.py Y DIR``, each a whole process on a fresh database, timed
 from start to exit (process start, imports and model load included). Reported per shape:
 trees/s of each (N / wall seconds; every run, then the mean), taskkb/naive, CPU seconds
-(user + system, the process and its workers), database bytes (the file with its ``-wal``,
-``-shm`` and ``-journal``; taskkb's FAISS index directory apart) over the input XML bytes,
-and the peak RSS of the largest process (``wait4``'s ``ru_maxrss``: taskkb's forked workers
-are not added to the main process). The row counts are checked after every run. The input
-files are read once before timing (page cache warm). ``bench/machine_speed.py`` runs before
-and after.
+(user + system, the process and its workers) and trees per CPU second (the ratio of those
+is what is left of the comparison when other work shares the cores), database bytes (the
+file with its ``-wal``, ``-shm`` and ``-journal``; taskkb's FAISS index directory apart)
+over the input XML bytes, and the peak RSS of the largest process (``wait4``'s
+``ru_maxrss``: taskkb's forked workers are not added to the main process). The row counts
+are checked after every run. The input files are read once before timing (page cache
+warm). ``bench/machine_speed.py`` runs before and after.
+
+Issue 11's size target is printed per shape: ``target = 1.5 * (input XML bytes + 200 * N)``,
+against taskkb's database (the SQLite file; and with its index directory, FAISS and lexical
+files, added). ``--keep-db`` keeps taskkb's last database of each shape as
+``WORKDIR/kb-SHAPE-nN.sqlite`` (and its ``.index``), for query benchmarks.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import argparse
 import os
 import shutil
 import sqlite3
+import statistics
 import subprocess
 import sys
 import time
@@ -102,6 +109,41 @@ def machine_speed() -> str:
     return out
 
 
+def wall(cmd: list[str]) -> float:
+    """Wall seconds of one whole process (its output discarded; it must succeed)."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def similar_pairs(db: Path, pairs: int, task_id: int, methods: list[str]) -> list[str]:
+    """``similar --id`` against ``import numpy``, alternated pair by pair; table rows."""
+    numpy_cmd = [PY, "-c", "import numpy"]
+    out = []
+    for method in methods:
+        cmd = [TASKKB, "--db", str(db), "similar", "--id", str(task_id)]
+        if method != "default":
+            cmd += ["--method", method]
+        first = wall(cmd)
+        wall(numpy_cmd)
+        ours, ref = [], []
+        for i in range(pairs):
+            if i % 2 == 0:
+                ours.append(wall(cmd))
+                ref.append(wall(numpy_cmd))
+            else:
+                ref.append(wall(numpy_cmd))
+                ours.append(wall(cmd))
+        ratio = statistics.median(a / b for a, b in zip(ours, ref, strict=True))
+        print(f"{db.name} similar --id {task_id} ({method}): first {first:.3f} s; median "
+              f"{statistics.median(ours):.3f} s (min {min(ours):.3f}, max {max(ours):.3f}); "
+              f"import numpy {statistics.median(ref):.3f} s; ratio {ratio:.2f}", flush=True)
+        out.append(f"| {db.name} | {method} | {first:.3f} | {statistics.median(ours):.3f} "
+                   f"({min(ours):.3f}–{max(ours):.3f}) | {statistics.median(ref):.3f} "
+                   f"| **{ratio:.2f}** |")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=20_000)
@@ -111,7 +153,18 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=Path("/work/perf11"))
     ap.add_argument("--naive-xml", choices=("file", "tree"), default="file",
                     help="naive_peer.py --xml: the text kept per tree (taskkb keeps the file's)")
+    ap.add_argument("--keep-db", action="store_true",
+                    help="keep taskkb's last database per shape as WORKDIR/kb-SHAPE-nN.sqlite")
+    ap.add_argument("--similar-pairs", type=int, default=0,
+                    help="time similar --id on each kept database: this many pairs")
+    ap.add_argument("--similar-only", action="store_true",
+                    help="no ingest: time similar --id on the databases of an earlier --keep-db")
+    ap.add_argument("--similar-id", type=int, default=123)
+    ap.add_argument("--similar-methods", default="default,word",
+                    help="comma-separated --method values ('default': none given)")
     args = ap.parse_args()
+    if args.similar_only and not args.similar_pairs:
+        ap.error("--similar-only needs --similar-pairs")
     args.workdir.mkdir(parents=True, exist_ok=True)
     shapes = {"A": 1, "B": args.per_file_b}
     wanted = [s.strip() for s in args.shapes.split(",") if s.strip()]
@@ -120,7 +173,7 @@ def main() -> int:
     print(f"{code_state()}; load average {os.getloadavg()[0]:.2f}; {os.cpu_count()} CPUs")
     print(f"machine speed before: {machine_speed()}\n")
     rows = []
-    for shape in wanted:
+    for shape in [] if args.similar_only else wanted:
         per_file = shapes[shape]
         corpus = generate(args.workdir, args.n, per_file)
         files, in_bytes = corpus_bytes(corpus)
@@ -141,18 +194,40 @@ def main() -> int:
                     raise SystemExit(f"{tool} stored {stored} trees, not {args.n}")
                 r["db"], r["index"] = db_bytes(db)
                 res[tool].append(r)
+                last = tool == "taskkb" and rep == args.repeat - 1
+                keep = args.workdir / f"kb-{shape}-n{args.n}.sqlite"
                 print(f"shape {shape} run {rep + 1} {tool:6}: {r['wall']:7.1f} s, "
                       f"{args.n / r['wall']:7.0f} trees/s, cpu {r['cpu']:6.1f} s, "
                       f"rss {r['rss']:5.0f} MB, db {r['db'] / 1e6:8.1f} MB"
                       + (f" + index {r['index'] / 1e6:.1f} MB" if r["index"] else ""),
                       flush=True)
-                remove_db(db)
+                if args.keep_db and last:
+                    remove_db(keep)
+                    for suffix in ("", "-wal", "-shm", "-journal", ".index"):
+                        if os.path.exists(f"{db}{suffix}"):
+                            os.replace(f"{db}{suffix}", f"{keep}{suffix}")
+                else:
+                    remove_db(db)
         rows.append((shape, per_file, files, in_bytes, res))
 
+    if args.similar_pairs:
+        methods = [m.strip() for m in args.similar_methods.split(",") if m.strip()]
+        print(f"\nsimilar --id, {args.similar_pairs} pairs; machine speed: {machine_speed()}")
+        sim_rows = []
+        for shape in wanted:
+            db = args.workdir / f"kb-{shape}-n{args.n}.sqlite"
+            if not db.exists():
+                raise SystemExit(f"no {db}: run with --keep-db first")
+            sim_rows += similar_pairs(db, args.similar_pairs, args.similar_id, methods)
+        print("\n| database | method | first run s | median s (min–max) | import numpy s "
+              "| median ratio |\n|---|---|---|---|---|---|")
+        print("\n".join(sim_rows))
     print(f"\nmachine speed after: {machine_speed()}; load average {os.getloadavg()[0]:.2f}\n")
+    if args.similar_only:
+        return 0
     print("| shape | files | input XML | tool | trees/s (runs) | mean trees/s | taskkb / naive "
-          "| CPU s | db bytes / XML bytes | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| CPU s | trees per CPU s (taskkb / naive) | db bytes / XML bytes | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for shape, per_file, files, in_bytes, res in rows:
         means = {t: sum(args.n / r["wall"] for r in rs) / len(rs) for t, rs in res.items()}
         for tool in ("taskkb", "naive"):
@@ -160,12 +235,26 @@ def main() -> int:
             runs = " / ".join(f"{args.n / r['wall']:,.0f}" for r in rs)
             ratio = f"**{means['taskkb'] / means['naive']:.2f}**" if tool == "taskkb" else ""
             cpu = " / ".join(f"{r['cpu']:.1f}" for r in rs)
+            per_cpu = {t: sum(args.n / r["cpu"] for r in v) / len(v) for t, v in res.items()}
+            eff = f"{per_cpu[tool]:,.0f}" + (
+                f" (**{per_cpu['taskkb'] / per_cpu['naive']:.2f}**)" if tool == "taskkb" else "")
             dbr = max(r["db"] for r in rs) / in_bytes
             idx = max(r["index"] for r in rs) / in_bytes
             dbs = f"{dbr:.2f}" + (f" (+{idx:.2f} index)" if idx else "")
             rss = max(r["rss"] for r in rs)
             print(f"| {shape} ({per_file}/file) | {files:,} | {in_bytes / 1e6:.1f} MB | {tool} "
-                  f"| {runs} | {means[tool]:,.0f} | {ratio} | {cpu} | {dbs} | {rss:.0f} |")
+                  f"| {runs} | {means[tool]:,.0f} | {ratio} | {cpu} | {eff} | {dbs} | {rss:.0f} |")
+    print("\nIssue 11's size target, 1.5 × (input XML + 200 bytes per tree), against taskkb's "
+          "database (largest run):\n")
+    print("| shape | input XML bytes | target bytes | db bytes | db / target "
+          "| db + index bytes | (db + index) / target |")
+    print("|---|---|---|---|---|---|---|")
+    for shape, per_file, _files, in_bytes, res in rows:
+        target = 1.5 * (in_bytes + 200 * args.n)
+        db = max(r["db"] for r in res["taskkb"])
+        both = max(r["db"] + r["index"] for r in res["taskkb"])
+        print(f"| {shape} ({per_file}/file) | {in_bytes:,} | {target:,.0f} | {db:,} "
+              f"| **{db / target:.2f}** | {both:,} | {both / target:.2f} |")
     return 0
 
 
