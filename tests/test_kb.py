@@ -329,3 +329,26 @@ def test_hnsw_index_agrees_with_exact_and_survives_updates(tmp_path: Path):
         top = hnsw.search_vector(target, k=1)[0]
         assert top.tree == "T8_0" and top.score == pytest.approx(1.0, abs=1e-5)
         assert len(hnsw.sync_index("word")) == 150
+
+
+def test_add_many_stores_an_upload_in_one_revision(tmp_path: Path):
+    """What the server does with an upload: every tree in one transaction (one revision),
+    sub-trees linked across the upload's files, outcomes in order."""
+    from taskkb.formats import read_text
+
+    main = read_text('<root BTCPP_format="4"><BehaviorTree ID="M"><Sequence>'
+                     '<SubTree ID="S"/><Act1/></Sequence></BehaviorTree></root>', "m.xml")
+    sub = read_text('<root BTCPP_format="4"><BehaviorTree ID="S"><Act2/></BehaviorTree>'
+                    '</root>', "s.xml")
+    with KnowledgeBase(tmp_path / "kb.sqlite") as kb:
+        before = kb.store.revision()
+        items = [(t, name, None) for doc, name in ((main, "m.xml"), (sub, "s.xml"))
+                 for t in doc.trees]
+        outs = kb.add_many(items, category="up", metas=[{"main": True}, {}])
+        assert [o.status for o in outs] == ["stored", "stored"]
+        assert kb.store.revision() == before + 1
+        again = kb.add_many(items, category="up")
+        assert [o.status for o in again] == ["duplicate", "duplicate"]
+        m = kb.get(outs[0].task_id)
+        assert m.category == "up" and m.meta == {"main": True}
+        assert kb.store.refs_of(m.id) == {"S": True}  # linked to the other file's tree

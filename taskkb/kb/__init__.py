@@ -157,6 +157,34 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
             outcomes = self._write_batch(tx, [pending], methods, report, prune={})
         return outcomes[0]
 
+    def add_many(
+        self,
+        items: Sequence[tuple[Tree, str, str | None]],
+        *,
+        category: str | None = None,
+        tags: Iterable[str] = (),
+        metas: Sequence[Mapping[str, Any]] | None = None,
+        methods: Sequence[str] = ("word",),
+    ) -> list[AddOutcome]:
+        """Store many trees in one transaction, embedded in one batch: ``(tree, source
+        label, source text)`` each (what a server receives as uploads). One revision for
+        all of them, so readers catch their indexes up once, not once per tree."""
+        from taskkb.ingestion import prepare_trees
+
+        if not items:
+            return []
+        prepared, models = prepare_trees([t for t, _, _ in items], self._method_map(methods))
+        tags = tuple(tags)
+        pending = [
+            _Pending(p, models, source, text, category, tags,
+                     dict(metas[i]) if metas is not None else {})
+            for i, (p, (_, source, text)) in enumerate(zip(prepared, items, strict=True))
+        ]
+        report = IngestReport()
+        with self.store.transaction() as tx:
+            outcomes = self._write_batch(tx, pending, methods, report, prune={})
+        return outcomes
+
     def ingest(
         self,
         inputs: Iterable[str],
@@ -374,6 +402,11 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
     def remove(self, task_id: int) -> bool:
         """Delete a task (its vectors go with it); False when there was none."""
         return self.store.remove_task(task_id)
+
+    def remove_many(self, task_ids: Iterable[int]) -> list[int]:
+        """Delete tasks in one transaction, all or nothing (a process killed in the middle
+        removed none of them); returns the ids that were there."""
+        return self.store.remove_tasks(list(task_ids))
 
     # -- reading -----------------------------------------------------------------------
 

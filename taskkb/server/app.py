@@ -627,6 +627,8 @@ def _ingest(kb: KnowledgeBase, inputs: list[tuple[str, bytes]], category: str | 
     from taskkb.kb import IngestReport
 
     report = IngestReport()
+    items: list[tuple[Any, str, str | None]] = []
+    metas: list[dict[str, Any]] = []
     for label, data in inputs:
         report.files += 1
         try:
@@ -639,15 +641,17 @@ def _ingest(kb: KnowledgeBase, inputs: list[tuple[str, bytes]], category: str | 
         except UnicodeDecodeError:
             text = None
         for tree in doc.trees:
-            outcome = kb.add(tree, source=label, category=category, tags=tags,
-                             meta={"main": tree.id == doc.main_tree_id, "format": doc.format},
-                             source_xml=text, methods=methods)
-            if outcome.status == "duplicate":
-                report.duplicates += 1
-            elif outcome.status == "updated":
-                report.updated += 1
-            else:
-                report.stored += 1
+            items.append((tree, label, text))
+            metas.append({"main": tree.id == doc.main_tree_id, "format": doc.format})
+    # One transaction (and one revision) for the whole upload, embedded in one batch.
+    for outcome in kb.add_many(items, category=category, tags=tags, metas=metas,
+                               methods=methods):
+        if outcome.status == "duplicate":
+            report.duplicates += 1
+        elif outcome.status == "updated":
+            report.updated += 1
+        else:
+            report.stored += 1
     report.unresolved = kb.store.unresolved_refs()
     out = views.ingest_json(report)
     return {**out, "added": report.stored, "unchanged": report.duplicates,
