@@ -388,8 +388,7 @@ def remove(ctx: click.Context, task_ids: tuple[int, ...]) -> None:
     kb = _kb(ctx)
     for task_id in task_ids:
         kb.get(task_id)  # an unknown id is an error before anything is deleted
-    for task_id in task_ids:
-        kb.remove(task_id)
+    kb.remove_many(task_ids)  # one transaction: a kill in the middle removes none
     click.echo(f"removed {len(task_ids)} task{'s' if len(task_ids) != 1 else ''}")
 
 
