@@ -96,6 +96,9 @@ class Vocabulary(Sequence[str]):
         return (blob[at[i] : at[i + 1]].decode() for i in range(len(self)))
 
 
+_LOOKUP_MEMO = 200_000  # terms remembered per index (about 20 MB at most)
+
+
 class LexicalIndex:
     """TF-IDF rows of task ids, stored by term (CSC), with the raw counts to re-fit."""
 
@@ -266,9 +269,19 @@ class LexicalIndex:
         return len(self.rows)
 
     def column_of(self, term: str) -> int | None:
-        """The column of a term, or None (the vocabulary is sorted: no dict to build)."""
+        """The column of a term, or None (the vocabulary is sorted: no dict to build; the
+        terms looked up are remembered, since the queries of a server share most terms)."""
+        memo = self.__dict__.setdefault("_looked_up", {})
+        try:
+            return memo[term]
+        except KeyError:
+            pass
         at = bisect.bisect_left(self.vocab, term)
-        return at if at < len(self.vocab) and self.vocab[at] == term else None
+        found = at if at < len(self.vocab) and self.vocab[at] == term else None
+        if len(memo) >= _LOOKUP_MEMO:
+            memo.clear()
+        memo[term] = found
+        return found
 
     def query(self, terms: Mapping[str, float]) -> QueryVector:
         """The TF-IDF vector of a query's term counts, as the index weighs its rows
