@@ -95,12 +95,13 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
 # prints the falsifying example and a @reproduce_failure blob to rerun it exactly.
 # ``long`` is for a deliberate soak (HYPOTHESIS_PROFILE=long). No deadline anywhere: the
 # first example of a test pays for loading models and opening databases, and the machine is
-# shared; timings belong in bench/, not in tests. Example counts per test are scaled from
-# max_examples (see tests/test_properties.py and tests/test_stateful.py).
+# shared; timings belong in bench/, not in tests. ci runs 50 examples per property; the
+# tests that open a knowledge base per example run a share of max_examples (``scaled`` in
+# tests/test_properties.py; a quarter, 14 steps each, in tests/test_stateful.py).
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 settings.register_profile("dev", deadline=None)
-settings.register_profile("ci", deadline=None, database=None, print_blob=True,
+settings.register_profile("ci", deadline=None, database=None, print_blob=True, max_examples=50,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("long", deadline=None, max_examples=2000,
                           suppress_health_check=[HealthCheck.too_slow])

@@ -162,6 +162,12 @@ def json_nodes(depth: int = 4) -> st.SearchStrategy[Node]:
     return st.one_of(leaf, many, one)
 
 
+def scaled(fraction: float) -> settings:
+    """A share of the profile's example count (tests/conftest.py: dev, ci, long), for the
+    tests whose examples cost a database or a knowledge base each."""
+    return settings(max_examples=max(5, int(settings.default.max_examples * fraction)))
+
+
 def _unwritable_key(trees: list[Tree], exc: FormatError) -> bool:
     """The one refusal these trees may meet: a port name that is not an XML name (some
     Unicode letters are word characters to Python but not name characters to XML), which
@@ -196,6 +202,10 @@ def test_xml_round_trip_keeps_every_content_hash(trees: list[Tree]) -> None:
         assert doc.main_tree_id == trees[-1].id
     assert doc.unresolved == {n.id for t in trees for _, n in t.walk()
                               if n.kind is SUB and not n.children}
+    # Then through JSON and XML again: the hashes do not drift.
+    again = read_text(write_json(list(doc.trees)), fmt="json").trees
+    last = read_text(write_xml(list(again)), fmt="xml").trees
+    assert [t.content_hash for t in last] == [t.content_hash for t in doc.trees]
 
 
 @given(st.lists(st.builds(Tree, st.text(JSON_CHAR, max_size=8), json_nodes()), min_size=1,
@@ -206,20 +216,6 @@ def test_json_round_trip_keeps_every_content_hash(trees: list[Tree]) -> None:
     assert [t.content_hash for t in doc.trees] == [t.content_hash for t in trees]
     assert doc.trees == tuple(trees)
     assert doc.main_tree_id == main
-
-
-@given(xml_documents())
-def test_xml_then_json_then_xml_is_one_tree(trees: list[Tree]) -> None:
-    """Through both formats in turn: the hashes do not drift."""
-    try:
-        first = read_text(write_xml(trees), fmt="xml").trees
-    except FormatError as exc:
-        if not _unwritable_key(trees, exc):
-            raise
-        assume(False)
-    again = read_text(write_json(list(first)), fmt="json").trees
-    last = read_text(write_xml(list(again)), fmt="xml").trees
-    assert [t.content_hash for t in last] == [t.content_hash for t in first]
 
 
 # ---------------------------------------------------------------------------- linearity
@@ -322,7 +318,7 @@ def transfer_kb(tmp_path_factory: pytest.TempPathFactory, word: WordMethod,
         yield kb
 
 
-@settings(max_examples=25)
+@scaled(0.25)
 @given(case=replacements(), method=st.sampled_from(["word", "typed"]))
 def test_transfer_derives_k_and_its_estimate_is_the_replaced_tree(
     transfer_kb, case: tuple[Tree, TreePath, Node], method: str
@@ -440,7 +436,7 @@ pool_documents = st.lists(
     min_size=1, max_size=4)
 
 
-@settings(max_examples=30)
+@scaled(0.3)
 @given(docs=pool_documents, as_json=st.lists(st.booleans(), min_size=4, max_size=4))
 def test_ingest_twice_changes_nothing(word: WordMethod, docs: list[list[Tree]],
                                       as_json: list[bool]) -> None:
@@ -477,7 +473,7 @@ def _shared_ids(docs: list[list[Tree]]) -> bool:
     return False
 
 
-@settings(max_examples=20)
+@scaled(0.2)
 @given(docs=pool_documents, as_json=st.lists(st.booleans(), min_size=4, max_size=4))
 def test_ingest_file_by_file_twice_changes_nothing(word: WordMethod, docs: list[list[Tree]],
                                                    as_json: list[bool]) -> None:
