@@ -15,12 +15,14 @@ Fifty seeded trials, seven kinds of work taken in turn (seed mod 7):
   test_migration_0002.py grows it.
 
 Each kind's command is first run once uninterrupted on a copy of its prepared base database
-(module fixture): that run is the reference outcome and its duration, from the moment the
+(module fixture): that run is the reference outcome, and it is timed from the moment the
 process opened the database (its ``-wal`` file appears: the base files have none) to its
-exit, is the window the kills are drawn in. A trial copies the base, starts the command,
-waits until it opened the database, sleeps ``random.Random(seed)``'s fraction of the window
-and sends SIGKILL (a run that ended first is tried again, on a fresh copy, with half the
-delay). Then:
+exit (the window), noting when it wrote (the ``-wal`` file or an index file changed: from
+the first such change to the last, the write span). A trial copies the base, starts the
+command, waits until it opened the database, sleeps a delay drawn by
+``random.Random(seed)`` (odd seeds: anywhere in the first 90 % of the window; even seeds: in
+the write span, give or take 20 ms) and sends SIGKILL; a run that ended first is tried
+again, on a fresh copy, with half the delay. Then:
 
 * ``PRAGMA integrity_check`` is ok and ``PRAGMA foreign_key_check`` empty (after the kill and
   after the re-run);
@@ -102,16 +104,44 @@ def _opened(db: Path, proc: subprocess.Popen) -> float:
     return time.monotonic()
 
 
-def _timed_run(db: Path, args: list[str]) -> tuple[float, str]:
-    """One uninterrupted run: its time from opening the database to its exit, and stdout."""
+def _files(db: Path) -> tuple:
+    """The sizes and times of the database's -wal file and of its index files: what a
+    write changes."""
+    from taskkb.location import index_dir_of
+
+    found = []
+    for path in (_wal(db), *sorted(index_dir_of(db).glob("*"))):
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            continue
+        found.append((path.name, st.st_size, st.st_mtime_ns))
+    return tuple(found)
+
+
+def _timed_run(db: Path, args: list[str]) -> tuple[float, tuple[float, float], str]:
+    """One uninterrupted run: its time from opening the database to its exit, the span
+    (from that moment) in which it wrote (the -wal file or an index file changed), and
+    its stdout."""
     assert not _wal(db).exists()
-    proc = subprocess.Popen(args, env=_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=db.parent)
-    started = _opened(db, proc)
-    out, err = proc.communicate(timeout=300)
-    window = time.monotonic() - started
-    assert proc.returncode == 0, err
-    return window, out
+    with (db.parent / "stdout.txt").open("w+", encoding="utf-8") as out:
+        proc = subprocess.Popen(args, env=_ENV, stdout=out, stderr=subprocess.PIPE,
+                                text=True, cwd=db.parent)
+        started = _opened(db, proc)
+        seen, changes = _files(db), []
+        while proc.poll() is None:
+            time.sleep(0.002)
+            now = _files(db)
+            if now != seen:
+                seen = now
+                changes.append(time.monotonic() - started)
+        window = time.monotonic() - started
+        err = proc.stderr.read() if proc.stderr else ""
+        assert proc.returncode == 0, err
+        out.seek(0)
+        stdout = out.read()
+    assert changes, "the run wrote nothing"
+    return window, (changes[0], changes[-1]), stdout
 
 
 def _run_and_kill(db: Path, args: list[str], delay: float) -> bool:
@@ -359,6 +389,7 @@ class Kind:
     base: Path
     args: Callable[[Path, random.Random], list[str]]
     window: float = 0.0
+    writes: tuple[float, float] = (0.0, 0.0)
     reference: dict[str, Any] = field(default_factory=dict)
     stdout: str = ""
     base_snapshot: dict[str, Any] = field(default_factory=dict)
@@ -434,7 +465,8 @@ class Lab:
         kind.base_snapshot = ({"raw": _raw_rows(kind.base)} if name == "upgrade"
                               else _snapshot(kind.base))
         ref = _copy_db(kind.base, self.root / f"reference-{name}")
-        kind.window, kind.stdout = _timed_run(ref, kind.args(ref, random.Random(-1)))
+        kind.window, kind.writes, kind.stdout = _timed_run(ref, kind.args(ref,
+                                                                         random.Random(-1)))
         _check_sqlite(ref)
         if name == "remove":  # the reference is the base without the ids
             kind.reference = {}
@@ -503,7 +535,10 @@ def test_kill_9(seed: int, lab: Lab, tmp_path: Path) -> None:
     name = KINDS[seed % len(KINDS)]
     kind = lab.kind(name)
     rng = random.Random(seed)
-    delay = rng.uniform(0.0, 0.9) * kind.window
+    if seed % 2:  # anywhere in the work
+        delay = rng.uniform(0.0, 0.9) * kind.window
+    else:  # while it writes (as the reference run did), give or take 20 ms
+        delay = rng.uniform(max(0.0, kind.writes[0] - 0.02), kind.writes[1] + 0.02)
     for attempt in range(KILL_TRIES):
         work = tmp_path / f"try{attempt}"
         db = _copy_db(kind.base, work)
@@ -547,7 +582,9 @@ def test_kill_9(seed: int, lab: Lab, tmp_path: Path) -> None:
     if log:
         with open(log, "a", encoding="utf-8") as fh:
             fh.write(json.dumps({"seed": seed, "kind": name, "delay": round(delay, 3),
-                                 "window": round(kind.window, 3), "tries": attempt + 1,
+                                 "window": round(kind.window, 3),
+                                 "writes": [round(w, 3) for w in kind.writes],
+                                 "tries": attempt + 1,
                                  **info}) + "\n")
 
 

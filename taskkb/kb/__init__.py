@@ -106,6 +106,7 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
         self._indexes: dict[str, _LiveIndex] = {}
+        self._model_ids: dict[str, int] = {}  # method -> its model's row (rows never change)
         self._lexical: dict[str, LexicalIndex] = {}
 
     def close(self) -> None:

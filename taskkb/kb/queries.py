@@ -45,8 +45,11 @@ class QueriesMixin:
 
         m = self.method(method)
         if isinstance(query, int):
-            model = self.store.get_or_create_model(m.identity)
-            ids, vectors = self.store.get_embeddings(method, model.id, [query])
+            model_id = self._model_ids.get(method)
+            if model_id is None:
+                model_id = self._model_ids[method] = self.store.get_or_create_model(
+                    m.identity).id
+            ids, vectors = self.store.get_embeddings(method, model_id, [query])
             if len(ids) == 0:
                 self.get(query)  # unknown id: the user's mistake
                 raise TaskKBError(f"task {query} has no {method!r} embedding; ingest it with "
