@@ -42,6 +42,7 @@ again, on a fresh copy, with half the delay. Then:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import json
@@ -280,7 +281,9 @@ def _index_repaired(db: Path) -> dict[str, str]:
 # -- corpora and base databases ----------------------------------------------------------------
 
 
+@functools.cache
 def _generator() -> Any:
+    """bench/generate_trees.py as a module (loaded once)."""
     spec = importlib.util.spec_from_file_location("generate_trees", GENERATOR)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
