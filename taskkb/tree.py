@@ -192,6 +192,8 @@ class Node:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Node:
         """Inverse of :meth:`to_dict`; raises :class:`TreeError` on a malformed mapping."""
+        if not isinstance(data, Mapping):  # a string or number where a node should be
+            raise TreeError(f"bad node {data!r}: not an object")
         try:
             kind = Kind(data["kind"])
             node_id = data["id"]
