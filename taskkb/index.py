@@ -313,9 +313,28 @@ class VectorIndex(_IdTable):
 _MAGIC = b"TASKKB-INDEX-2\n"
 
 
+STALE_TEMPORARY_SECONDS = 3600.0
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Delete what a writer of ``path`` killed mid-write left (its temporary file), once it
+    is an hour old: a younger one may be another process's write in progress."""
+    import glob
+    import time
+
+    cutoff = time.time() - STALE_TEMPORARY_SECONDS
+    for tmp in path.parent.glob(f"{glob.escape(path.name)}.*.tmp"):
+        try:
+            if tmp.stat().st_mtime < cutoff:
+                tmp.unlink()
+        except OSError:
+            pass  # gone already, or not ours to remove
+
+
 def _atomic_write(path: Path, data: bytes | Iterable[bytes | memoryview]) -> None:
     """Write ``data`` (or its parts, one after another: no joined copy) to ``path``
     atomically: a temporary file beside it, fsync, rename."""
+    _remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:

@@ -126,3 +126,26 @@ def test_the_mapped_file_answers_as_the_faiss_index(tmp_path: Path, data) -> Non
         fh.truncate(path.stat().st_size - 4)
     with pytest.raises(ValueError):
         FlatVectors.open(path)
+
+
+def test_a_save_removes_what_a_killed_save_left_once_it_is_stale(tmp_path: Path, data) -> None:
+    import os
+    import time
+
+    from taskkb.index import STALE_TEMPORARY_SECONDS
+
+    ids, vectors = data
+    index = VectorIndex(16)
+    index.add(ids, vectors)
+    path = tmp_path / "i.faiss"
+    old = tmp_path / "i.faiss.abc123.tmp"  # what a save killed mid-write leaves
+    young = tmp_path / "i.faiss.def456.tmp"  # another process's save in progress
+    other = tmp_path / "j.faiss.abc123.tmp"
+    for f in (old, young, other):
+        f.write_bytes(b"partial")
+    past = time.time() - STALE_TEMPORARY_SECONDS - 60
+    os.utime(old, (past, past))
+    os.utime(other, (past, past))
+    index.save(path, Manifest("flat", "word", "m:16:x", 16, len(index), index.max_id, 1))
+    assert not old.exists() and young.exists() and other.exists()
+    assert VectorIndex.load(path)[0].max_id == index.max_id

@@ -253,8 +253,10 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         report.unresolved = self.store.unresolved_refs()
         for name in methods:
             self.sync_index(name, save=True)
-        if report.stored or report.updated or report.removed or report.reembedded:
-            self.sync_lexical_if_built()
+        # Always, even when nothing changed: a re-run of an ingest killed after its last
+        # batch but before this merge finds only duplicates, and must still finish the merge
+        # (a cheap revision check when the lexical indexes are current).
+        self.sync_lexical_if_built()
         return report
 
     def _library(self, tx: Transaction, wanted: set[str], batch: Mapping[str, Tree]) -> dict:
