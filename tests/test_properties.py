@@ -505,13 +505,11 @@ def test_ingest_file_by_file_twice_changes_nothing(word: WordMethod, docs: list[
     assert hashes == sorted((t[1], t[2], t[4]) for t in at_once[1])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "found while writing these properties: a file's sub-tree reference "
-    "resolved within the file is re-linked to another file's tree of the same ID when that "
-    "file is ingested later (KnowledgeBase._update_dependents), and back when the first "
-    "file is ingested again: the knowledge base depends on the order of ingests"))
-def test_a_tree_id_defined_in_two_files_makes_the_order_matter(tmp_path: Path,
-                                                               word: WordMethod) -> None:
+def test_a_files_own_subtree_definition_wins_whatever_the_order(tmp_path: Path,
+                                                                word: WordMethod) -> None:
+    """Found by these properties: another file defining the same sub-tree ID re-linked a
+    file's reference resolved within the file, and the knowledge base depended on the order
+    of ingests. A file's own definition wins, as in BehaviorTree.CPP."""
     from taskkb.kb import KnowledgeBase
 
     a, b = tmp_path / "a.xml", tmp_path / "b.xml"

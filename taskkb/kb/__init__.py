@@ -371,11 +371,17 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
             if not users:
                 break
             trees = {tree_id: prepared.get_tree() for tree_id, prepared in defined.items()}
+            # A task whose own file defines X keeps that X (BehaviorTree.CPP links a file's
+            # references to its own trees first): only the others are re-linked.
+            own = tx.own_definitions(users, trees)
             relinked: list[tuple[StoredTask, Tree]] = []
             for task in tx.get_tasks(sorted(users)):
                 old = task.tree()
-                stale = subtree_ids(old) & set(trees)
-                relinked.append((task, Tree(old.id, unlink(old.root, stale))))
+                stale = (subtree_ids(old) & set(trees)) - own.get(task.id, set())
+                if stale:
+                    relinked.append((task, Tree(old.id, unlink(old.root, stale))))
+            if not relinked:
+                break
             linked = self._resolve(tx, [t for _, t in relinked], trees)
             # Prepared once: the canonical JSON and hash written are those of the vectors.
             again, models = prepare_trees(linked, self._method_map(methods))

@@ -194,6 +194,28 @@ class Reader:
         ).scalar_one_or_none()
         return [STDIN_SOURCE, *files] if stdin else files
 
+    def own_definitions(self, task_ids: Collection[int], tree_ids: Collection[str]
+                        ) -> dict[int, set[str]]:
+        """Of these tree IDs, those that a file holding each task defines itself (a task
+        whose file has its own ``<BehaviorTree ID="X">`` uses that X, as BehaviorTree.CPP
+        does, whatever other files define)."""
+        o = task_sources.c
+        files: dict[int, set[str]] = {int(i): set() for i in task_ids}
+        for chunk in _chunks(sorted(files)):
+            q = sa.select(o.task_id, o.source).where(_in(self._conn, o.task_id, chunk))
+            for task_id, source in self._conn.execute(q):
+                files[int(task_id)].add(source)
+        wanted = set(tree_ids)
+        defines: dict[str, set[str]] = {}
+        all_files = sorted(set().union(*files.values())) if files else []
+        for chunk in _chunks(all_files):
+            q = sa.select(o.source, o.tree_id).where(_in(self._conn, o.source, chunk))
+            for source, tree_id in self._conn.execute(q):
+                if tree_id in wanted:
+                    defines.setdefault(source, set()).add(tree_id)
+        return {i: set().union(*(defines.get(f, set()) for f in fs)) if fs else set()
+                for i, fs in files.items()}
+
     def task_ids(self, *, category: str | None = None) -> list[int]:
         """Every task id (of a category), ascending."""
         q = sa.select(tasks.c.id).order_by(tasks.c.id)
