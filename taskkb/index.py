@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -334,6 +333,8 @@ def _remove_stale_temporaries(path: Path) -> None:
 def _atomic_write(path: Path, data: bytes | Iterable[bytes | memoryview]) -> None:
     """Write ``data`` (or its parts, one after another: no joined copy) to ``path``
     atomically: a temporary file beside it, fsync, rename."""
+    import tempfile
+
     _remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:

@@ -25,8 +25,6 @@ import hashlib
 import json
 import os
 import re
-import socket
-import tempfile
 import threading
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -109,6 +107,8 @@ def _write_cache(path: Path, entries: dict[str, dict[str, Any]]) -> None:
         entries = dict(list(entries.items())[-_MAX_ENTRIES:])
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        import tempfile
+
         fd, tmp = tempfile.mkstemp(prefix=".checksums-", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
@@ -209,6 +209,8 @@ def _host_resolves(host: str, timeout: float) -> bool:
     """Whether ``host`` resolves within ``timeout`` s (the lookup runs in a daemon thread)."""
     result: list[bool] = []
 
+    import socket
+
     def lookup() -> None:
         try:
             socket.getaddrinfo(host, 443, type=socket.SOCK_STREAM)
@@ -242,6 +244,8 @@ def require_online(host: str | None, what: str) -> float:
 @contextlib.contextmanager
 def socket_timeout(seconds: float) -> Iterator[None]:
     """Set the process-wide default socket timeout for the duration of a download."""
+    import socket
+
     old = socket.getdefaulttimeout()
     socket.setdefaulttimeout(seconds)
     try:

@@ -16,8 +16,6 @@ Every failure a user can cause is a one-line ``ModelError``.
 
 from __future__ import annotations
 
-import bz2
-import gzip
 import logging
 import os
 import re
@@ -301,6 +299,9 @@ def _load_default_glove() -> WordVectors:
 def _open_head(path: Path) -> bytes:
     """The first bytes of ``path``, decompressed when it ends in .gz or .bz2."""
     suffix = path.suffix.lower()
+    import bz2
+    import gzip
+
     opener = gzip.open if suffix == ".gz" else bz2.open if suffix == ".bz2" else open
     try:
         with opener(path, "rb") as fh:
