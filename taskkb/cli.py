@@ -110,15 +110,16 @@ def embed(file: str, tree_id: str | None, method: str, model: str | None, as_jso
 @click.option("--method", type=click.Choice(["word", "sentence", "typed", "all"]),
               default="word",
               show_default=True, help="Which embeddings to compute and index.")
-@click.option("--batch-size", type=click.IntRange(min=1), default=1000, show_default=True,
-              help="Files per transaction (each batch is all or nothing).")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None,
+              help="Files per transaction (each batch is all or nothing) [default: 1,000, "
+                   "or fewer large files: about 1.5 MB of input].")
 @click.option("--jobs", "-j", type=click.IntRange(min=0), default=None,
               help="Worker processes that read and embed files [default: one per CPU, "
                    "for 1,000 files or more each; 0: none].")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.pass_context
 def ingest(ctx: click.Context, paths: tuple[str, ...], category: str | None,
-           tags: tuple[str, ...], method: str, batch_size: int, jobs: int | None,
+           tags: tuple[str, ...], method: str, batch_size: int | None, jobs: int | None,
            as_json: bool) -> None:
     """Store every behavior tree of files, directories (recursive), globs or - (stdin).
 

@@ -290,6 +290,7 @@ def prepared_chunks(
     jobs: int | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     ahead: int = 0,
+    work: int = 0,
 ) -> Iterator[PreparedChunk]:
     """The inputs, prepared, chunk by chunk in input order.
 
@@ -298,8 +299,11 @@ def prepared_chunks(
     writes and memory stays bounded whatever the number of files. When the chunk asked for
     is not ready, this process prepares the next chunk not yet handed out rather than wait:
     it has a CPU of its own, and one process per CPU, no more, is what runs fastest.
+    ``work`` is the input's size in typical one-tree files (a file of 100 trees counts
+    for about 100), when it is larger than the number of files: it decides, with ``jobs``,
+    whether workers are worth starting.
     """
-    workers = worker_count(jobs, len(sources), methods, sources)
+    workers = worker_count(jobs, max(len(sources), work), methods, sources)
     if workers == 0:
         # In this process alone, a chunk is a whole batch, as the embedding batch always was
         # (the sentence encoder's last bits depend on what else is in its batch).

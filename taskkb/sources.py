@@ -5,7 +5,7 @@ from __future__ import annotations
 import glob
 import os
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +69,22 @@ def _walk(root: str, suffixes: tuple[str, ...]) -> list[str]:
             if name.lower().endswith(suffixes):
                 found.append(name if base == "." else os.path.join(base, name))
     return found
+
+
+def mean_file_bytes(sources: Sequence[Source], samples: int = 64) -> float:
+    """The mean size of the files among ``sources``, from up to ``samples`` of them evenly
+    spaced (0 when none can be looked at: standard input only, or files gone)."""
+    files = [s.path for s in sources if s.path is not None]
+    if not files:
+        return 0.0
+    step = max(1, len(files) // samples)
+    sizes = []
+    for path in files[::step][:samples]:
+        try:
+            sizes.append(os.stat(path).st_size)
+        except OSError:
+            continue
+    return sum(sizes) / len(sizes) if sizes else 0.0
 
 
 def read_stdin(limit: int) -> bytes:

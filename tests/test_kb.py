@@ -352,3 +352,21 @@ def test_add_many_stores_an_upload_in_one_revision(tmp_path: Path):
         m = kb.get(outs[0].task_id)
         assert m.category == "up" and m.meta == {"main": True}
         assert kb.store.refs_of(m.id) == {"S": True}  # linked to the other file's tree
+
+
+def test_default_batches_hold_about_batch_bytes_of_input(tmp_path: Path, monkeypatch):
+    """Large files make short batches by default (memory is bounded by the trees of a
+    batch, whatever the number of trees per file); an explicit --batch-size is kept."""
+    import taskkb.kb as kbmod
+
+    write_library(tmp_path / "lib", 6)
+    size = sum(f.stat().st_size for f in (tmp_path / "lib").glob("*.xml")) / 6
+    monkeypatch.setattr(kbmod, "BATCH_BYTES", int(2.5 * size))  # two files per batch
+    with KnowledgeBase(tmp_path / "a.sqlite") as kb:
+        before = kb.store.revision()
+        assert kb.ingest([str(tmp_path / "lib")], jobs=0).stored == 6
+        assert kb.store.revision() - before == 3
+    with KnowledgeBase(tmp_path / "b.sqlite") as kb:
+        before = kb.store.revision()
+        assert kb.ingest([str(tmp_path / "lib")], jobs=0, batch_size=6).stored == 6
+        assert kb.store.revision() - before == 1

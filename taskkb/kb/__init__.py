@@ -33,12 +33,14 @@ if TYPE_CHECKING:
 
 
 from taskkb.kb.common import (
+    BATCH_BYTES,
     COLLECT_EVERY,
     DEFAULT_BATCH,
     DEFAULT_SEARCH,
     MANIFEST_NAME,
     MAX_RESOLVE_ROUNDS,
     SEARCH_METHODS,
+    TYPICAL_FILE_BYTES,
     IngestReport,
     Measure,
     Result,
@@ -193,23 +195,25 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         category: str | None = None,
         tags: Iterable[str] = (),
         methods: Sequence[str] = ("word",),
-        batch_size: int = DEFAULT_BATCH,
+        batch_size: int | None = None,
         jobs: int | None = None,
         progress: Callable[[int], None] | None = None,
     ) -> IngestReport:
         """Read files, directories (recursive), globs or ``-`` and store every tree in them.
 
         Each batch of ``batch_size`` files is one transaction; a bad file is reported and
-        skipped. A ``manifest.json`` at the top of an ingested directory (as in the bundled
-        corpus) gives each listed file's category and tags (its ``split``); ``category`` and
-        ``tags`` given here win over it. ``jobs`` worker processes read and embed the files
-        beside this one (``None``: one per CPU for a large ingest; 0: none; see
-        :mod:`taskkb.ingestion`).
+        skipped. By default a batch is :data:`DEFAULT_BATCH` files, or fewer when they are
+        large: about :data:`BATCH_BYTES` of input, so that memory is bounded by the trees of a
+        batch whatever the number of trees per file. A ``manifest.json`` at the top of an
+        ingested directory (as in the bundled corpus) gives each listed file's category and
+        tags (its ``split``); ``category`` and ``tags`` given here win over it. ``jobs``
+        worker processes read and embed the files beside this one (``None``: one per CPU
+        for a large ingest; 0: none; see :mod:`taskkb.ingestion`).
         """
         from taskkb.ingestion import DEFAULT_CHUNK, prepared_chunks
-        from taskkb.sources import expand
+        from taskkb.sources import expand, mean_file_bytes
 
-        if batch_size < 1:
+        if batch_size is not None and batch_size < 1:
             raise TaskKBError("batch size must be at least 1")
         if jobs is not None and jobs < 0:
             raise TaskKBError("jobs must be 0 (no worker processes) or more")
@@ -218,8 +222,12 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         sources = list(expand(inputs))
         report = IngestReport()
         tags = tuple(tags)
+        file_bytes = mean_file_bytes(sources)
+        if batch_size is None:
+            batch_size = max(1, min(DEFAULT_BATCH, int(BATCH_BYTES // max(file_bytes, 1.0))))
         chunks = prepared_chunks(sources, self._method_map(methods), jobs=jobs,
-                                 chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size)
+                                 chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size,
+                                 work=int(len(sources) * file_bytes / TYPICAL_FILE_BYTES))
         files = ((got, chunk.models) for chunk in chunks for got in chunk.files)
         # closing(): the worker processes end with the last batch, not when the generator
         # is garbage-collected (and at once on an error).

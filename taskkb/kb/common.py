@@ -19,7 +19,9 @@ SEARCH_METHODS = ("hybrid", "lexical", "word", "sentence", "typed")
 DEFAULT_SEARCH = "hybrid"
 DENSE_FOR_HYBRID = "word"
 MANIFEST_NAME = "manifest.json"
-DEFAULT_BATCH = 1000
+DEFAULT_BATCH = 1000  # files per transaction, at most, by default
+BATCH_BYTES = 1_500_000  # ... and about this much XML: a batch of 100-tree files is short
+TYPICAL_FILE_BYTES = 1_300  # the one-tree files the worker threshold was measured on
 # How many angular neighbours the magnitude measure re-ranks, per answer wanted.
 RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
