@@ -29,7 +29,8 @@ IndexKind = Literal["flat", "hnsw"]
 BATCH_FOR_THREADS = 64  # queries at once from which FAISS may use every core
 DEFAULT_THREADS = os.cpu_count() or 1
 MANIFEST_VERSION = 2  # 2: a flat index's file holds its unit vectors, not a FAISS blob
-RESCORE_MARGIN = 16  # candidates beyond k re-scored exactly, so near-ties cut alike
+RESCORE_MARGIN = 16  # candidates asked for beyond k
+TIE_BAND = 1e-5  # every row within this of the k-th float32 score is re-scored exactly
 
 
 @dataclass(frozen=True)
@@ -80,10 +81,36 @@ def exact_hits(ids: np.ndarray, unit_rows: np.ndarray, query: np.ndarray, k: int
     q = np.asarray(query, dtype=np.float64)
     # Normalised again in float64: a float32 unit vector's length is 1 only to ~1e-7, and
     # Eq. (4) near cos = 1 magnifies that to ~1e-4 (a task would not be 1.0 like itself).
-    norms = np.linalg.norm(rows, axis=1) * float(np.linalg.norm(q))
-    cos = (rows @ q) / np.where(norms > 0, norms, 1.0)
+    # Row by row (not a matrix product, whose summation order depends on the number of
+    # rows): a task's cosine must not depend on which other candidates were re-scored.
+    norms = np.sqrt((rows * rows).sum(axis=1)) * float(np.sqrt((q * q).sum()))
+    cos = (rows * q).sum(axis=1) / np.where(norms > 0, norms, 1.0)
     order = np.lexsort((ids, -cos))[:k]
     return Hits(ids[order], np.clip(cos[order], -1.0, 1.0))
+
+
+def _candidates(ids: np.ndarray, cos: np.ndarray, banned: set[int], k: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """FAISS's answers that are not banned and lie within :data:`TIE_BAND` of the k-th best
+    of them (all of them when there are k or fewer), best first."""
+    pairs = [(i, c) for i, c in zip(ids.tolist(), cos.tolist(), strict=True)
+             if i != -1 and i not in banned]
+    if len(pairs) > k:
+        cut = pairs[k - 1][1] - TIE_BAND
+        pairs = [p for p in pairs if p[1] >= cut]
+    return (np.array([i for i, _ in pairs], dtype=np.int64),
+            np.array([c for _, c in pairs], dtype=np.float64))
+
+
+def lowest_ids(ids: np.ndarray, k: int, banned: Iterable[int],
+               allow: np.ndarray | None) -> Hits:
+    """The answer to a zero query vector (no direction: as near to every task): the ``k``
+    lowest ids that may be answers, each with cosine 0."""
+    ok = ~np.isin(ids, np.fromiter((int(i) for i in banned), dtype=np.int64))
+    if allow is not None:
+        ok &= np.isin(ids, allow)
+    chosen = np.sort(ids[ok])[:k].astype(np.int64)
+    return Hits(chosen, np.zeros(len(chosen)))
 
 
 class _IdTable:
@@ -211,11 +238,23 @@ class VectorIndex(_IdTable):
         # A few queries run faster on one thread: OpenMP's start-up and the second core
         # (often a hyper-thread) cost more than they bring (bench/bench_query.py).
         faiss.omp_set_num_threads(1 if unit.shape[0] < BATCH_FOR_THREADS else DEFAULT_THREADS)
-        _, ids = self._faiss.search(unit, want, params=params)  # candidates only
+        cos, ids = self._faiss.search(unit, want, params=params)  # candidates only
         out = []
-        for query, row_ids in zip(unit, ids, strict=True):
-            keep = np.array([i for i in row_ids.tolist() if i != -1 and i not in banned],
-                            dtype=np.int64)
+        for query, row_cos, row_ids in zip(unit, cos, ids, strict=True):
+            if not query.any():  # a zero vector is as near to every task: the lowest ids
+                out.append(lowest_ids(self._ids, k, banned, allow))
+                continue
+            size = want
+            while True:
+                keep, kept_cos = _candidates(row_ids, row_cos, banned, k)
+                # Rows tied with the k-th best may lie beyond what FAISS returned: ask for
+                # more until the last one returned is below the band.
+                if size >= len(self) or not len(kept_cos) or (
+                        row_cos[-1] < kept_cos[min(k, len(kept_cos)) - 1] - TIE_BAND):
+                    break
+                size = min(len(self), 2 * size)
+                more_cos, more_ids = self._faiss.search(query[None, :], size, params=params)
+                row_cos, row_ids = more_cos[0], more_ids[0]
             rows = self._faiss.reconstruct_batch(keep) if len(keep) else np.zeros((0, self.dim))
             out.append(exact_hits(keep, rows, query, k))
         return out
@@ -417,9 +456,13 @@ class FlatVectors(_IdTable):
             if k <= 0 or not len(rows):
                 out.append(Hits(np.zeros(0, np.int64), np.zeros(0)))
                 continue
+            if not query.any():
+                out.append(lowest_ids(self._ids, k, banned, allow))
+                continue
             scores = self._unit[rows] @ query if len(rows) < len(mask) else self._unit @ query
-            want = min(len(rows), k + RESCORE_MARGIN)
-            best = np.argpartition(-scores, want - 1)[:want]
-            cand = rows[best]
+            cand = rows
+            if len(rows) > k:  # every row within the band of the k-th best, ties included
+                kth = -np.partition(-scores, k - 1)[k - 1]
+                cand = rows[scores >= kth - TIE_BAND]
             out.append(exact_hits(self._ids[cand], self._unit[cand], query, k))
         return out

@@ -149,3 +149,35 @@ def test_a_save_removes_what_a_killed_save_left_once_it_is_stale(tmp_path: Path,
     index.save(path, Manifest("flat", "word", "m:16:x", 16, len(index), index.max_id, 1))
     assert not old.exists() and young.exists() and other.exists()
     assert VectorIndex.load(path)[0].max_id == index.max_id
+
+
+def test_both_paths_agree_on_many_ties_and_a_zero_query(tmp_path: Path) -> None:
+    """More equal vectors than k + the margin (FAISS keeps some, a partition others): both
+    paths re-score every row tied with the k-th best and answer the lowest ids; a zero
+    query is as near to every task and answers the lowest ids too."""
+    from taskkb.index import FlatVectors
+
+    rng = np.random.default_rng(5)
+    ids = np.arange(1, 301, dtype=np.int64)
+    a, b = rng.normal(size=8), rng.normal(size=8)
+    vectors = np.array([a if i % 2 else b for i in range(300)], dtype=np.float32)
+    # Same directions, lengths by powers of two: their unit vectors are equal to the bit.
+    vectors *= rng.choice([0.5, 1.0, 2.0, 4.0], size=(300, 1)).astype(np.float32)
+    index = VectorIndex(8)
+    index.add(ids, vectors)
+    path = tmp_path / "t.faiss"
+    index.save(path, Manifest("flat", "word", "m:8:x", 8, 300, 300, 1))
+    mapped, _ = FlatVectors.open(path)
+    for q, kwargs in ((a, {}), (b, {"exclude": [2, 4]}), (a, {"allow": ids[100:]}),
+                      (np.zeros(8), {}), (np.zeros(8), {"exclude": [1]})):
+        x = index.search(q, 5, **kwargs)[0]
+        y = mapped.search(q, 5, **kwargs)[0]
+        assert x.ids.tolist() == y.ids.tolist()
+        assert x.cosine.tolist() == y.cosine.tolist()
+        allowed = [int(i) for i in ids if int(i) not in kwargs.get("exclude", ())
+                   and ("allow" not in kwargs or i in kwargs["allow"])]
+        if not q.any():
+            assert x.ids.tolist() == allowed[:5] and not x.cosine.any()
+        else:
+            same = [i for i in allowed if (i % 2 == 0) == (q is a)]  # id i: vectors[i - 1]
+            assert x.ids.tolist() == same[:5]  # the lowest ids among the tied
