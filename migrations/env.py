@@ -49,9 +49,14 @@ def run_online() -> None:
     engine = make_engine(config.get_main_option("sqlalchemy.url") or resolve_url(None))
     try:
         with engine.connect() as conn:
+            sqlite = conn.dialect.name == "sqlite"
+            if sqlite:  # batch migrations copy tables: a cascade would empty their children
+                conn.connection.driver_connection.execute("PRAGMA foreign_keys = OFF")
             _configure(conn)
             with context.begin_transaction():
                 context.run_migrations()
+                if sqlite and conn.exec_driver_sql("PRAGMA foreign_key_check").first():
+                    raise RuntimeError("the migration left rows breaking foreign keys")
     finally:
         engine.dispose()
 

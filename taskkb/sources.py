@@ -77,9 +77,9 @@ def mean_file_bytes(sources: Sequence[Source], samples: int = 64) -> float:
     files = [s.path for s in sources if s.path is not None]
     if not files:
         return 0.0
-    step = max(1, len(files) // samples)
+    n = min(samples, len(files))
     sizes = []
-    for path in files[::step][:samples]:
+    for path in (files[i * len(files) // n] for i in range(n)):
         try:
             sizes.append(os.stat(path).st_size)
         except OSError:

@@ -312,3 +312,23 @@ def test_kill_9_in_the_middle_of_an_upgrade_leaves_a_database_that_upgrades(
         assert _rows_0002(engine) == before
     finally:
         engine.dispose()
+
+
+def test_alembic_run_by_hand_upgrades_without_cascading_deletes(tmp_path: Path) -> None:
+    """A developer's own `alembic upgrade head` (env.py with its own connection): the batch
+    copy of `tasks` must not cascade into task_sources, embeddings and subtree_refs."""
+    from alembic import command
+
+    db = _copy_fixture(tmp_path)
+    con = sqlite3.connect(db)
+    before = _rows_0001(con)
+    con.close()
+    cfg = alembic_config()
+    cfg.set_main_option("sqlalchemy.url", f"sqlite:///{db}")
+    command.upgrade(cfg, "head")
+    _check_sqlite_file(db)
+    engine = sa.create_engine(f"sqlite:///{db}")
+    try:
+        assert _rows_0002(engine) == before
+    finally:
+        engine.dispose()

@@ -28,7 +28,7 @@ down_revision: str | None = "0001"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-_PAGE = 1000  # tasks converted per round trip
+_PAGE = 250  # tasks converted per round trip (each holds its whole file's text in 0001)
 _LEVEL = 3  # Zstandard level, as taskkb.store.packing.LEVEL was when this was written
 
 
@@ -52,8 +52,17 @@ def _autoincrement_seq(conn: sa.engine.Connection) -> int | None:
         "SELECT seq FROM sqlite_sequence WHERE name = 'tasks'").scalar_one_or_none()
 
 
+def _refuse_cascades(conn: sa.engine.Connection) -> None:
+    """On SQLite the batch steps copy ``tasks``: with foreign keys on, dropping the old copy
+    would cascade into every table that refers to it."""
+    if conn.dialect.name == "sqlite" and conn.exec_driver_sql("PRAGMA foreign_keys").scalar():
+        raise RuntimeError("run this migration with PRAGMA foreign_keys = OFF "
+                           "(taskkb db upgrade does)")
+
+
 def upgrade() -> None:
     conn = op.get_bind()
+    _refuse_cascades(conn)
     seq = _autoincrement_seq(conn)
     sources = op.create_table(
         "sources",
@@ -139,8 +148,10 @@ def _source_ids(
 
 
 def downgrade() -> None:
-    """Back to 0001: the texts unpacked into every task's row again."""
+    """Back to 0001: the texts unpacked into every task's row again (the two columns come
+    back last in ``tasks``, not where 0001 created them)."""
     conn = op.get_bind()
+    _refuse_cascades(conn)
     seq = _autoincrement_seq(conn)
     with op.batch_alter_table("tasks") as batch:
         batch.add_column(sa.Column("canonical_json", sa.Text(), nullable=True))

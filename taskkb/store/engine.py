@@ -246,8 +246,16 @@ def upgrade(db: str | os.PathLike[str] | None = None) -> UpgradeResult:
                 engine.dialect.name == "sqlite"):
             # A migration that copied tables leaves their old pages free in the file; VACUUM
             # gives them back (atomic: a kill during it leaves the upgraded file as it was).
-            with engine.connect() as conn:
-                conn.connection.driver_connection.execute("VACUUM")
+            import sqlite3
+
+            try:
+                with engine.connect() as conn:
+                    conn.connection.driver_connection.execute("VACUUM")
+            except sqlite3.Error as exc:  # the upgrade is committed; only the space waits
+                raise TaskKBError(
+                    f"{display_url(url)} is upgraded to {result.after}, but VACUUM failed "
+                    f"({exc}): the file keeps the old pages until 'sqlite3 FILE VACUUM'"
+                ) from None
         return result
     except sa.exc.SQLAlchemyError as exc:
         raise _wrap_db_error(exc, url) from None
