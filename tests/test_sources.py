@@ -7,8 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import sqlalchemy as sa
 
+from taskkb.errors import TaskKBError
 from taskkb.store import TaskRecord, open_store
 from taskkb.tree import Kind, Node, Tree
 
@@ -93,3 +95,30 @@ def test_show_prints_a_tasks_own_element_or_its_file(tmp_path: Path) -> None:
                            capture_output=True, text=True).stdout
     assert whole == FILE
     assert kb.source_of(ids["A"], whole_file=True) == FILE
+
+
+def test_an_edit_outside_a_tree_reaches_its_stored_source(db_url: str, tmp_path: Path) -> None:
+    """A file edited only in a comment: its trees are unchanged (duplicates), but their
+    stored source is the new text (`show --source`), the old copy goes, and the lexical
+    index reads the new comment."""
+    from taskkb.kb import KnowledgeBase
+
+    f = tmp_path / "a.xml"
+    f.write_text(FILE.replace("A's comment", "grasp the mug"))
+    with KnowledgeBase(db_url) as kb:
+        kb.ingest([str(f)], jobs=0)
+        a = next(t.id for t in kb.store.find_tasks(tree_id="A"))
+        with pytest.raises(TaskKBError, match="no term of the query"):
+            kb.similar("kettle", 3, method="lexical")
+        before = kb.store.revision()
+        f.write_text(FILE.replace("A's comment", "pour the kettle"))
+        report = kb.ingest([str(f)], jobs=0)
+        assert report.duplicates == 2 and report.stored == report.updated == 0
+        assert kb.store.revision() == before + 1
+        assert "pour the kettle" in kb.source_of(a) and "mug" not in kb.source_of(a)
+        assert kb.source_of(a, whole_file=True) == f.read_text()
+        assert kb.store.source_stats()[0] == 1  # the old text is gone
+        assert [r.id for r in kb.similar("kettle", 3, method="lexical")] == [a]
+        again = kb.store.revision()
+        kb.ingest([str(f)], jobs=0)  # nothing changed at all: no write
+        assert kb.store.revision() == again

@@ -55,6 +55,8 @@ class _Slot:
     occs: set[Key]
     stdin: bool
     values: dict[str, Any] | None = None
+    text_hash: str | None = None  # the hash of the source text it refers to now
+    new_text: str | None = None  # a newer text of its primary file, same content
     dropped: bool = False
     alias: _Slot | None = None
     stdin_changed: bool = False
@@ -133,11 +135,20 @@ class Transaction(Reader):
                 slot.occs.add(key)
                 key_owner[key] = slot
 
+        hashed: dict[int, str] = {}  # id(text) -> its hash: a file's trees share one str
         for rec in batch:
             key = None if rec.source == STDIN_SOURCE else (rec.source, rec.tree_id)
             dup = by_hash.get(rec.content_hash)
             old = key_owner.get(key) if key is not None else None
             if old is not None and old is dup:  # unchanged
+                if rec.source_xml is not None and rec.source == dup.source and dup.id:
+                    # Same tree, but its file's text may have changed elsewhere (comments,
+                    # other trees): the task's source follows its primary file.
+                    h = hashed.get(id(rec.source_xml))
+                    if h is None:
+                        h = hashed[id(rec.source_xml)] = text_hash(rec.source_xml)
+                    if h != dup.text_hash:
+                        dup.new_text, dup.text_hash = rec.source_xml, h
                 plan.append(("duplicate", dup, None))
                 continue
             replaced = None
@@ -214,17 +225,20 @@ class Transaction(Reader):
                 if (r.source, r.tree_id) in keys
             )
         rows: dict[int, Any] = {}
-        cols = (t.id, t.content_hash, t.source, t.from_stdin)
+        with_text = tasks.outerjoin(sources, t.source_id == sources.c.id)
+        select = sa.select(t.id, t.content_hash, t.source, t.from_stdin,
+                           sources.c.hash.label("text_hash")).select_from(with_text)
         for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch))):
             rows.update((r.id, r) for r in self._conn.execute(
-                sa.select(*cols).where(_in(self._conn, t.content_hash, chunk))
+                select.where(_in(self._conn, t.content_hash, chunk))
             ))
         for chunk in _chunks(sorted(set(owner_of.values()) - set(rows))):
             rows.update((r.id, r) for r in self._conn.execute(
-                sa.select(*cols).where(_in(self._conn, t.id, chunk))
+                select.where(_in(self._conn, t.id, chunk))
             ))
         slots = {
-            i: _Slot(i, r.content_hash, r.source, set(), bool(r.from_stdin))
+            i: _Slot(i, r.content_hash, r.source, set(), bool(r.from_stdin),
+                     text_hash=r.text_hash)
             for i, r in rows.items()
         }
         for chunk in _chunks(sorted(slots)):
@@ -287,6 +301,9 @@ class Transaction(Reader):
                 [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id} for k in moved],
             )
         live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
+        self._refresh_texts([slot for slot in live_slots.values()
+                             if slot.new_text is not None and slot.id not in updated
+                             and slot.values is None])
         stdin_ids = [slot.id for slot in live_slots.values() if slot.stdin_changed]
         for chunk in _chunks(stdin_ids):
             self._conn.execute(
@@ -352,6 +369,34 @@ class Transaction(Reader):
             )
             gone += self._conn.execute(unused).rowcount or 0
         return gone
+
+    def _refresh_texts(self, slots: Sequence[_Slot]) -> None:
+        """Point unchanged tasks at the newer text of their primary file. Their vectors'
+        ``seq`` moves to this revision, so that the indexes that catch up by revision read
+        them again (the lexical index reads comments from the text)."""
+        if not slots:
+            return
+        t = tasks.c
+        rows = [{_SOURCE_TEXT: slot.new_text} for slot in slots]
+        self._intern_sources(rows)
+        ids = [int(slot.id) for slot in slots if slot.id is not None]
+        for chunk in _chunks(ids):
+            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
+            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
+        now = _utcnow()
+        self._conn.execute(
+            sa.update(tasks).where(t.id == bindparam("b_id")).values(
+                source_id=bindparam("b_src"), updated_at=now),
+            [{"b_id": slot.id, "b_src": row["source_id"]} for slot, row in zip(
+                slots, rows, strict=True)],
+        )
+        for chunk in _chunks(ids):
+            self._conn.execute(
+                sa.update(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk))
+                .values(seq=self.seq))
+        for slot in slots:
+            slot.new_text = None
+        self.dirty = True
 
     def _update_in_place(self, updated: dict[int, _Slot]) -> None:
         """New content for existing rows; their vectors and references go."""
