@@ -72,11 +72,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(db: str) -> tuple[subprocess.Popen, str]:
+def start_server(db: str, workers: int = 1) -> tuple[subprocess.Popen, str]:
     port = free_port()
     env = {**os.environ, "TASKKB_TOKEN": TOKEN}
     proc = subprocess.Popen([sys.executable, "-m", "taskkb.cli", "--db", db, "serve",
-                             "--port", str(port), "--no-access-log", "--log-level", "warning"],
+                             "--port", str(port), "--no-access-log", "--log-level", "warning",
+                             "--workers", str(workers)],
                             env=env, stdout=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     start = time.monotonic()
@@ -205,6 +206,7 @@ def main() -> int:
     ap.add_argument("--db", required=True, help="the knowledge base (changed by the mixed "
                                                 "phase: use a copy)")
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=1, help="taskkb serve --workers")
     ap.add_argument("--requests", type=int, default=4000, help="per method, phase 1")
     ap.add_argument("--methods", default="hybrid,word,lexical")
     ap.add_argument("--in-process", type=int, default=300, help="queries per method, phase 2")
@@ -218,7 +220,7 @@ def main() -> int:
     print(f"# bench_server ({code_state()}), {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.2f}")
     print(f"machine speed before: {loop_seconds():.2f} s (bench/machine_speed.py loop)")
-    proc, url = start_server(args.db)
+    proc, url = start_server(args.db, args.workers)
     try:
         total = httpx.get(url + "/api/tasks", params={"limit": 1}).json()["total"]
         listing = httpx.get(url + "/api/tasks", params={"limit": 1000, "offset": 0}).json()

@@ -654,10 +654,12 @@ def reproduce(out_dir: str, docs_path: str | None, corpus_dir: str | None,
 @click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]),
               default="info", show_default=True)
 @click.option("--no-access-log", is_flag=True, help="No line per request on standard error.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Server processes on the one port (each with its own indexes in memory).")
 @click.pass_context
 def serve(ctx: click.Context, host: str, port: int, token: str | None, token_reads: bool,
           cors_origins: tuple[str, ...], serve_db: str | None, max_upload_mb: int,
-          max_files: int, log_level: str, no_access_log: bool) -> None:
+          max_files: int, log_level: str, no_access_log: bool, workers: int) -> None:
     """Serve the knowledge base over HTTP: a JSON API, its docs at /docs, and a web page.
 
     Reads are open (unless --token-reads); writes need the token. Several servers can
@@ -680,7 +682,7 @@ def serve(ctx: click.Context, host: str, port: int, token: str | None, token_rea
     click.echo(f"taskkb serving http://{host}:{port} (writes {writes}; API docs at /docs)",
                err=True)
     run_server(config, host=host, port=port, log_level=log_level,
-               access_log=not no_access_log)
+               access_log=not no_access_log, workers=workers)
 
 
 @cli.group()

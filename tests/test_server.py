@@ -539,6 +539,34 @@ def test_a_real_server_answers_as_the_cli(corpus_db: str) -> None:
         server.stop()
 
 
+def test_several_worker_processes_share_the_port_and_the_store(corpus_db: str) -> None:
+    """`taskkb serve --workers 2`: two processes answer on the one port (seen by the pid in
+    /api/health, over fresh connections), and a tree ingested through one of them is in
+    every later answer, whichever process gives it."""
+    server = Server(corpus_db, TOKEN, "--workers", "2")
+    try:
+        seen: set[int] = set()
+        for _ in range(200):
+            seen.add(httpx.get(server.url + "/api/health", timeout=30).json()["process"])
+            if len(seen) == 2:
+                break
+        assert len(seen) == 2, "a second worker process never answered"
+        r = httpx.post(server.url + "/api/ingest", headers=AUTH, timeout=60,
+                       files={"files": ("gen700.xml", tree_xml(700).encode())}).json()
+        assert r["added"] == 1
+        query = {"text": "grasp part seven hundred", "k": 3, "method": "lexical"}
+        answered: set[int] = set()
+        for _ in range(40):
+            health = httpx.get(server.url + "/api/health", timeout=30).json()
+            assert health["revision"] == r["revision"]
+            answered.add(health["process"])
+            got = httpx.post(server.url + "/api/similar", json=query, timeout=60).json()
+            assert got["results"][0]["tree"] == "Gen700"
+        assert answered <= seen
+    finally:
+        server.stop()
+
+
 def test_two_servers_over_one_postgresql_see_each_other(pg_database_url: str) -> None:
     with KnowledgeBase(pg_database_url) as kb:
         kb.ingest([str(TRAIN)])

@@ -368,7 +368,8 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         """Liveness and size: open to all (for load balancers), even with --token-reads."""
         kb = served.kb
         with kb.store.snapshot() as r:
-            return {"status": "ok", "tasks": r.count(), "revision": r.revision()}
+            return {"status": "ok", "tasks": r.count(), "revision": r.revision(),
+                    "process": os.getpid()}
 
     @app.get("/api/metrics", tags=["service"], dependencies=[Read])
     def get_metrics() -> dict[str, Any]:
