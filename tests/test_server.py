@@ -589,6 +589,7 @@ def test_two_servers_over_one_postgresql_see_each_other(pg_database_url: str) ->
         again = httpx.post(a.url + "/api/similar", json=query, timeout=60).json()["results"]
         assert new_id not in [x["id"] for x in again]
         health = [httpx.get(s.url + "/api/health", timeout=60).json() for s in (a, b)]
+        assert health[0].pop("process") != health[1].pop("process")  # two processes
         assert health[0] == health[1] and health[0]["tasks"] == 30
     finally:
         a.stop()
