@@ -150,15 +150,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         methods: Sequence[str] = ("word",),
     ) -> AddOutcome:
         """Store one tree (resolving its sub-trees against the knowledge base) and embed it."""
-        from taskkb.ingestion import prepare_trees
-
-        prepared, models = prepare_trees([tree], self._method_map(methods))
-        pending = _Pending(prepared[0], models, source, source_xml, category, tuple(tags),
-                           dict(meta or {}))
-        report = IngestReport()
-        with self.store.transaction() as tx:
-            outcomes = self._write_batch(tx, [pending], methods, report, prune={})
-        return outcomes[0]
+        return self.add_many([(tree, source, source_xml)], category=category, tags=tags,
+                             metas=[meta or {}], methods=methods)[0]
 
     def add_many(
         self,

@@ -354,6 +354,14 @@ class Transaction(Reader):
                 text = row.pop(_SOURCE_TEXT)
                 row["source_id"] = None if text is None else ids[hash_of[id(text)]]
 
+    def _release_sources_of(self, task_ids: Sequence[int]) -> None:
+        """Note the texts these tasks refer to now, about to be replaced or let go, for
+        :meth:`collect_sources`."""
+        t = tasks.c
+        for chunk in _chunks(list(task_ids)):
+            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
+            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
+
     def collect_sources(self) -> int:
         """Delete the source texts that this transaction's changes left without a task;
         returns how many. Run by :meth:`Store.transaction` before it commits."""
@@ -380,9 +388,7 @@ class Transaction(Reader):
         rows = [{_SOURCE_TEXT: slot.new_text} for slot in slots]
         self._intern_sources(rows)
         ids = [int(slot.id) for slot in slots if slot.id is not None]
-        for chunk in _chunks(ids):
-            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
-            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
+        self._release_sources_of(ids)
         now = _utcnow()
         self._conn.execute(
             sa.update(tasks).where(t.id == bindparam("b_id")).values(
@@ -402,9 +408,7 @@ class Transaction(Reader):
         """New content for existing rows; their vectors and references go."""
         t = tasks.c
         ids = list(updated)
-        for chunk in _chunks(ids):
-            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
-            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
+        self._release_sources_of(ids)
         # Park the rows' hashes first: one batch may move a hash from one row to another.
         self._conn.execute(
             sa.update(tasks).where(t.id == bindparam("b_id")).values(
