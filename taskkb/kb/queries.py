@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -49,12 +50,13 @@ class QueriesMixin:
             if model_id is None:
                 model_id = self._model_ids[method] = self.store.get_or_create_model(
                     m.identity).id
-            ids, vectors = self.store.get_embeddings(method, model_id, [query])
-            if len(ids) == 0:
+            with self.store.snapshot() as reader:
+                blob = reader.lookups.vector(query, method, model_id)
+            if blob is None:
                 self.get(query)  # unknown id: the user's mistake
                 raise TaskKBError(f"task {query} has no {method!r} embedding; ingest it with "
                                   f"--method {method}")
-            return vectors[0], query
+            return np.frombuffer(blob, dtype="<f4").astype(np.float32), query
         if isinstance(query, Tree):
             resolved = self._resolve_for_query(query)
             return m.embed([resolved]).vectors[0], self._own_task(resolved)
@@ -126,11 +128,12 @@ class QueriesMixin:
                                       allow=self._category_ids(category))
         return results
 
-    def _lexical_query(self, query: Tree | int | str, *, resolved: bool = False
+    def _lexical_query(self, query: Tree | int | str, *, resolved: bool = False,
+                       with_tree: bool = True
                        ) -> tuple[LexicalIndex, QueryVector, Tree | None]:
         """The lexical index for this kind of query (its profile), the query's vector in
-        it, and the query tree when there is one (``resolved``: a tree query's sub-trees are
-        linked already)."""
+        it, and the query tree when there is one and ``with_tree`` (``resolved``: a tree
+        query's sub-trees are linked already)."""
         from taskkb.fields import stored_terms, text_terms, tree_terms
 
         if isinstance(query, str):
@@ -138,12 +141,16 @@ class QueriesMixin:
             return lexical, lexical.query(text_terms(query)), None
         lexical = self.sync_lexical("tree")
         if isinstance(query, int):
-            task = self.get(query)  # an unknown id is the user's mistake
-            # The task's own terms, from its row: its TF-IDF row, without a scan of the
-            # index for it.
-            terms = stored_terms(task.tree_id, task.canonical_json, task.source_xml,
-                                 bool(task.meta.get("main", False)), "tree")
-            return lexical, lexical.query(terms), task.tree()
+            # The task's own terms, from its row (the light read: no dates, tags or hash):
+            # its TF-IDF row, without a scan of the index for it.
+            row = self.store.terms_row(query)
+            if row is None:
+                self.get(query)  # an unknown id is the user's mistake: one clear line
+            assert row is not None
+            terms = stored_terms(row.tree_id, row.canonical_json, row.source_xml,
+                                 row.is_main, "tree")
+            tree = Tree.from_dict(json.loads(row.canonical_json)) if with_tree else None
+            return lexical, lexical.query(terms), tree
         tree = query if resolved else self._resolve_for_query(query)
         return lexical, lexical.query(tree_terms(tree)), tree
 
@@ -164,7 +171,7 @@ class QueriesMixin:
         if isinstance(query, Tree):  # linked once, for the lexical and the dense side
             query = self._resolve_for_query(query)
             own = self._own_task(query)
-        lexical, q, _ = self._lexical_query(query, resolved=True)
+        lexical, q, _ = self._lexical_query(query, resolved=True, with_tree=False)
         exclude = () if own is None else (own,)
         allow = self._category_ids(category)
         pool = k * RERANK_POOL if measure == "magnitude" else k

@@ -239,6 +239,7 @@ class Store:
     get_task = _read(Reader.get_task)
     get_tasks = _read(Reader.get_tasks)
     get_task_summaries = _read(Reader.get_task_summaries)
+    terms_row = _read(Reader.terms_row)
     find_summaries = _read(Reader.find_summaries)
     task_ids = _read(Reader.task_ids)
     find_tasks = _read(Reader.find_tasks)

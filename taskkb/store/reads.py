@@ -10,6 +10,7 @@ from sqlalchemy import bindparam
 from sqlalchemy.engine import Connection
 
 from taskkb.errors import TaskKBError
+from taskkb.store.lookups import Lookups, TermsRow
 from taskkb.store.packing import unpack
 from taskkb.store.records import (
     STDIN_SOURCE,
@@ -21,7 +22,6 @@ from taskkb.store.records import (
 )
 from taskkb.store.schema import (
     embeddings,
-    meta,
     models,
     removals,
     sources,
@@ -102,10 +102,12 @@ class Reader:
 
     def __init__(self, conn: Connection) -> None:
         self._conn = conn
+        self.lookups = Lookups.over(conn)
+        """The small reads of a query, as the light path runs them (one SQL text each)."""
 
     def revision(self) -> int:
         """The store's generation: it grows with every committed change, by any process."""
-        return int(self._conn.execute(sa.select(meta.c.revision)).scalar_one())
+        return self.lookups.revision()
 
     def count(self) -> int:
         """Number of stored tasks."""
@@ -128,13 +130,11 @@ class Reader:
     def get_task_summaries(self, task_ids: Sequence[int]) -> list[TaskSummary]:
         """What a result prints (id, tree ID, category, source), in the order asked;
         unknown ids are left out. No tree or source text is fetched."""
-        t = tasks.c
-        found: dict[int, TaskSummary] = {}
-        unique = list(dict.fromkeys(int(i) for i in task_ids))
-        for chunk in _chunks(unique):
-            q = sa.select(*_SUMMARY_COLUMNS).where(_in(self._conn, t.id, chunk))
-            found.update((r[0], _summary(r)) for r in self._conn.execute(q))
-        return [found[i] for i in unique if i in found]
+        return self.lookups.summaries_in_order(task_ids)
+
+    def terms_row(self, task_id: int) -> TermsRow | None:
+        """What a task's lexical terms are read from (no dates, tags or hash), or None."""
+        return self.lookups.terms_row(task_id)
 
     def find_summaries(self, *, category: str | None = None, limit: int | None = None
                        ) -> list[TaskSummary]:

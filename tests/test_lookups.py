@@ -1,0 +1,90 @@
+"""The light and full forms of the store's query lookups give the same values, and the
+values of the store's whole rows, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taskkb.kb import KnowledgeBase
+from taskkb.store.lookups import Lookups, _pyformat
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def kb(db_url: str) -> KnowledgeBase:
+    kb = KnowledgeBase(db_url)
+    kb.ingest([str(ROOT / "corpus" / "train")])
+    return kb
+
+
+def test_full_form_matches_whole_rows(kb: KnowledgeBase) -> None:
+    ids = kb.store.task_ids()
+    assert len(ids) > 5
+    model = kb.store.get_or_create_model(kb.method("word").identity)
+    whole = {t.id: t for t in kb.store.get_tasks(ids)}
+    asked = [ids[3], 10**9, ids[0], ids[3]]  # an unknown id and a repeat
+    with kb.store.snapshot() as reader:
+        lookups = reader.lookups
+        assert lookups.revision() == reader.revision() > 0
+        assert lookups.model_id(model.name, model.dim, model.checksum) == model.id
+        assert lookups.model_id(model.name, model.dim + 1, model.checksum) is None
+        assert [s.id for s in reader.get_task_summaries(asked)] == [ids[3], ids[0]]
+        for task_id in ids:
+            t = whole[task_id]
+            summary = lookups.summaries([task_id])[task_id]
+            assert (summary.tree_id, summary.category, summary.source, summary.tags) == (
+                t.tree_id, t.category, t.source, t.tags)
+            row = lookups.terms_row(task_id)
+            assert row is not None
+            assert (row.tree_id, row.canonical_json, row.source_xml, row.is_main) == (
+                t.tree_id, t.canonical_json, t.source_xml, bool(t.meta.get("main", False)))
+            blob = lookups.vector(task_id, "word", model.id)
+            _, vectors = kb.store.get_embeddings("word", model.id, [task_id])
+            assert blob is not None
+            assert np.array_equal(np.frombuffer(blob, "<f4"), vectors[0])
+        assert lookups.terms_row(10**9) is None
+        assert lookups.vector(ids[0], "typed", model.id) is None
+        assert lookups.summaries([]) == {}
+
+
+def test_light_form_equals_full_form(tmp_path: Path) -> None:
+    path = tmp_path / "kb.sqlite"
+    with KnowledgeBase(path) as kb:
+        kb.ingest([str(ROOT / "corpus" / "train")])
+        ids = kb.store.task_ids()
+        model = kb.store.get_or_create_model(kb.method("word").identity)
+        with kb.store.snapshot() as reader:
+            full = reader.lookups
+            expected = (full.schema_version(), full.revision(),
+                        full.model_id(model.name, model.dim, model.checksum),
+                        full.summaries(ids), [full.terms_row(i) for i in ids],
+                        [full.vector(i, "word", model.id) for i in ids])
+    light, con = Lookups.open_sqlite(path)
+    try:
+        got = (light.schema_version(), light.revision(),
+               light.model_id(model.name, model.dim, model.checksum),
+               light.summaries(ids), [light.terms_row(i) for i in ids],
+               [light.vector(i, "word", model.id) for i in ids])
+    finally:
+        con.close()
+    assert got == expected
+    assert expected[0] is not None and expected[2] is not None
+
+
+def test_many_ids_span_several_statements(kb: KnowledgeBase) -> None:
+    ids = kb.store.task_ids()
+    asked = ids * 3  # repeats, then unknown ids across three statements
+    asked += list(range(10**6, 10**6 + 1200))  # unknown ids across three chunks
+    with kb.store.snapshot() as reader:
+        found = reader.lookups.summaries(asked)
+    assert sorted(found) == sorted(ids)
+
+
+def test_pyformat_keeps_literals() -> None:
+    assert _pyformat("SELECT 1 WHERE a = :a AND b LIKE '5%' AND c::text = :c") == (
+        "SELECT 1 WHERE a = %(a)s AND b LIKE '5%%' AND c::text = %(c)s")
+
