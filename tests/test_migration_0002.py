@@ -94,6 +94,8 @@ def _rows_0002(engine: sa.Engine) -> dict[str, list[tuple]]:
     for r in rows:
         r = list(r)
         r[6], r[7] = _unpack(r[6]), _unpack(r[7])
+        if isinstance(r[8], bytes | memoryview):  # PostgreSQL at 0003 stores the hash's bytes
+            r[8] = bytes(r[8]).hex()
         tasks.append(_task_row(tuple(r)))
     out["tasks"] = tasks
     return out

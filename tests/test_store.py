@@ -330,6 +330,12 @@ def test_a_key_moving_in_one_batch_keeps_what_another_key_holds(store: Store) ->
     assert sql_count(store, "tasks") == 2
 
 
+def _hashes_by_id(conn: sa.Connection) -> dict[int, str]:
+    """``tasks.content_hash`` by id, as hex (PostgreSQL stores the bytes: schema 0003)."""
+    t = metadata.tables["tasks"]
+    return dict(conn.execute(sa.select(t.c.id, t.c.content_hash)).all())
+
+
 def test_random_batches_agree_with_a_plain_model(store: Store) -> None:
     """Whatever the order: every file's current tree and every tree read from stdin is
     stored, once, and nothing else is."""
@@ -350,7 +356,7 @@ def test_random_batches_agree_with_a_plain_model(store: Store) -> None:
                 files[(src, rec.tree_id)] = rec.content_hash
         out = store.add_tasks(batch)
         with store.engine.connect() as conn:
-            stored = dict(conn.exec_driver_sql("SELECT id, content_hash FROM tasks").all())
+            stored = _hashes_by_id(conn)
             keys = {
                 (src, tid): stored[i]
                 for src, tid, i in conn.exec_driver_sql(
@@ -395,7 +401,7 @@ def test_hashes_moving_between_rows_in_one_batch(store: Store) -> None:
     assert [o.status for o in out] == ["updated", "updated", "updated"]
     assert [o.task_id for o in out] == [w.task_id, u.task_id, w.task_id]
     with store.engine.connect() as conn:
-        rows = dict(conn.exec_driver_sql("SELECT id, content_hash FROM tasks").all())
+        rows = _hashes_by_id(conn)
     assert rows == {w.task_id: batch[2].content_hash, u.task_id: h1.content_hash}
 
 

@@ -3,6 +3,8 @@ create exactly (a test compares)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlalchemy import (
     JSON,
     BigInteger,
@@ -18,10 +20,11 @@ from sqlalchemy import (
     MetaData,
     String,
     Table,
+    TypeDecorator,
     UniqueConstraint,
 )
 
-SCHEMA_HEAD = "0002"
+SCHEMA_HEAD = "0003"
 """The newest migration this code knows; an up-to-date store is opened without Alembic."""
 
 NAMING_CONVENTION = {
@@ -31,6 +34,33 @@ NAMING_CONVENTION = {
     "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
     "pk": "pk_%(table_name)s",
 }
+
+
+
+class HexDigest(TypeDecorator[str]):
+    """A SHA-256 given and read back as its 64 hex digits: stored as that text on SQLite,
+    and as its 32 bytes (``bytea``) on PostgreSQL, where the text costs twice the bytes in
+    the row and in the unique index (migration 0003). SQLite keeps the text: its raw
+    ``sqlite3`` read paths and its one-parameter ``IN`` lists (``json_each``) compare text."""
+
+    impl = String(64)
+    cache_ok = True
+
+    def load_dialect_impl(self, dialect: Any) -> Any:
+        if dialect.name == "postgresql":
+            return dialect.type_descriptor(LargeBinary())
+        return dialect.type_descriptor(String(64))
+
+    def process_bind_param(self, value: str | None, dialect: Any) -> Any:
+        if value is None or dialect.name != "postgresql":
+            return value
+        return bytes.fromhex(value)
+
+    def process_result_value(self, value: Any, dialect: Any) -> str | None:
+        if value is None or dialect.name != "postgresql":
+            return value
+        return bytes(value).hex()
+
 
 metadata = MetaData(naming_convention=NAMING_CONVENTION)
 """The schema as the code sees it; the migrations create exactly this (a test compares)."""
@@ -58,16 +88,16 @@ sources = Table(
     "sources",
     metadata,
     Column("id", Integer, primary_key=True),
-    Column("hash", String(64), nullable=False),
+    Column("hash", HexDigest(), nullable=False),
     Column("size", Integer, nullable=False),
     Column("data", LargeBinary, nullable=False),
     UniqueConstraint("hash"),
     sqlite_autoincrement=True,
 )
-"""Source texts, one row per distinct content: ``hash`` is the SHA-256 (hex) of the UTF-8
-text, ``size`` its length in bytes, ``data`` the text compressed (:mod:`taskkb.store.packing`).
-Every task read from a file refers to that file's row; a row nothing refers to is deleted by
-the transaction that let it go."""
+"""Source texts, one row per distinct content: ``hash`` is the SHA-256 of the UTF-8
+text (:class:`HexDigest`), ``size`` its length in bytes, ``data`` the text compressed
+(:mod:`taskkb.store.packing`). Every task read from a file refers to that file's row; a row
+nothing refers to is deleted by the transaction that let it go."""
 
 tasks = Table(
     "tasks",
@@ -80,20 +110,20 @@ tasks = Table(
     Column("meta", JSON, nullable=False),
     Column("tree_json", LargeBinary, nullable=False),
     Column("source_id", Integer, ForeignKey("sources.id"), nullable=True),
-    Column("content_hash", String(64), nullable=False),
+    Column("content_hash", HexDigest(), nullable=False),
     Column("from_stdin", Boolean, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
     Column("updated_at", DateTime(timezone=True), nullable=False),
     UniqueConstraint("content_hash"),
     Index(None, "tree_id"),
     Index(None, "category"),
-    Index(None, "source", "tree_id"),
     Index(None, "source_id"),
     sqlite_autoincrement=True,  # ids are index ids: never reuse one
 )
 """``tree_json`` is :meth:`taskkb.tree.Tree.canonical_json` compressed (it holds sub-trees
 linked from other files, so it cannot be rebuilt from the task's source alone);
-``source_id`` is the text it was read from (None when there is none)."""
+``source_id`` is the text it was read from (None when there is none). No query looks a
+task up by ``tasks.source`` (that is ``task_sources``' key): 0003 dropped its index."""
 
 task_sources = Table(
     "task_sources",

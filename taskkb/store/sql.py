@@ -1,4 +1,5 @@
-"""SQL helpers shared by reads and writes: one-parameter IN lists, chunks, bulk inserts."""
+"""SQL helpers shared by reads and writes: one-parameter IN lists, chunks, bulk inserts
+(the driver's ``executemany`` on SQLite, binary ``COPY`` on PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,20 @@ from datetime import UTC, datetime
 from typing import Any
 
 import sqlalchemy as sa
-from sqlalchemy import JSON, Boolean, DateTime, Table
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    Integer,
+    LargeBinary,
+    String,
+    Table,
+)
 from sqlalchemy.engine import Connection
+
+from taskkb.store.schema import HexDigest
 
 _CHUNK = 500  # ids per IN (...) list: far below SQLite's and PostgreSQL's parameter limits
 
@@ -91,11 +104,70 @@ def _memoized(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return converted
 
 
+def _json_text(value: Any) -> str:
+    return json.dumps(value)  # what SQLAlchemy's JSON type (and psycopg's Json) would send
+
+
+# PostgreSQL's binary COPY: the type each column's values are sent as, and how a value is
+# converted first. A ``json`` column is sent as text: the binary form of json *is* its text.
+_COPY_TYPE: dict[type, str] = {
+    Integer: "int4", BigInteger: "int8", Float: "float8", Boolean: "bool", String: "text",
+    LargeBinary: "bytea", JSON: "text", HexDigest: "bytea",
+}
+_COPY_BIND: dict[type, Callable[[Any], Any]] = {
+    JSON: _json_text, HexDigest: bytes.fromhex, Boolean: bool,
+}
+
+
+def _copy_type(column: sa.Column[Any]) -> str | None:
+    kind = type(column.type)
+    if kind is DateTime:
+        return "timestamptz" if column.type.timezone else "timestamp"  # type: ignore[attr-defined]
+    return _COPY_TYPE.get(kind)
+
+
+def _copy_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> bool:
+    """The rows through PostgreSQL's ``COPY ... FROM STDIN (FORMAT binary)`` with psycopg 3,
+    in the connection's transaction; False (nothing written) when that is not possible here
+    (another driver, or a column type without a mapping)."""
+    raw = conn.connection.driver_connection
+    if conn.dialect.driver != "psycopg" or not hasattr(raw, "cursor"):
+        return False
+    cols = list(rows[0])
+    types = [_copy_type(table.c[c]) for c in cols]
+    if None in types:
+        return False
+    convert = [
+        (i, _memoized(f) if f is _json_text else f) for i, c in enumerate(cols)
+        if (f := _COPY_BIND.get(type(table.c[c].type)))
+    ]
+    import psycopg
+
+    names = ", ".join(f'"{c}"' for c in cols)
+    sql = f'COPY "{table.name}" ({names}) FROM STDIN (FORMAT binary)'
+    try:
+        with raw.cursor() as cur, cur.copy(sql) as copy:
+            copy.set_types(types)
+            for row in rows:
+                values = [row[c] for c in cols]
+                for i, f in convert:
+                    if values[i] is not None:
+                        values[i] = f(values[i])
+                copy.write_row(values)
+    except psycopg.Error as exc:  # as SQLAlchemy would raise it (IntegrityError, ...)
+        raise sa.exc.DBAPIError.instance(sql, None, exc, psycopg.Error) from exc
+    return True
+
+
 def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
-    """A bulk INSERT. On SQLite it goes straight to the driver's ``executemany`` (values
-    converted as SQLAlchemy's types would), which is about three times faster for the
-    thousand-row batches of an ingest; elsewhere it is SQLAlchemy's own executemany."""
+    """A bulk INSERT (every row with the same keys). On SQLite it goes straight to the
+    driver's ``executemany`` (values converted as SQLAlchemy's types would), about three
+    times faster than SQLAlchemy's for the thousand-row batches of an ingest; on PostgreSQL
+    with psycopg 3 it is a binary ``COPY`` (:func:`_copy_rows`); elsewhere SQLAlchemy's own
+    executemany."""
     if not rows:
+        return
+    if conn.dialect.name == "postgresql" and _copy_rows(conn, table, rows):
         return
     if conn.dialect.name != "sqlite":
         conn.execute(sa.insert(table), list(rows))

@@ -295,10 +295,14 @@ class Transaction(Reader):
             for slot in live:
                 slot.id = new_ids[slot.hash]
         if moved:
+            # In key order: files come in path order, so the primary key grows at its right
+            # end, whose B-tree pages split full (in a file's tree order, PostgreSQL's were
+            # left half empty).
             _insert_rows(
                 self._conn,
                 task_sources,
-                [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id} for k in moved],
+                [{"source": k[0], "tree_id": k[1], "task_id": key_owner[k].id}
+                 for k in sorted(moved)],
             )
         live_slots = {id(slot): slot for _, slot, _ in plan if not slot.dropped}
         self._refresh_texts([slot for slot in live_slots.values()
@@ -410,11 +414,13 @@ class Transaction(Reader):
         ids = list(updated)
         self._release_sources_of(ids)
         # Park the rows' hashes first: one batch may move a hash from one row to another.
+        # A parked value is the id in 16 hex digits: hex (PostgreSQL stores its bytes), and
+        # never the 64 of a real hash.
         self._conn.execute(
             sa.update(tasks).where(t.id == bindparam("b_id")).values(
                 content_hash=bindparam("b_park")
             ),
-            [{"b_id": i, "b_park": f"~{i}"} for i in ids],
+            [{"b_id": i, "b_park": f"{i:016x}"} for i in ids],
         )
         cols = [c for c in updated[ids[0]].values or {} if c not in ("created_at", "from_stdin")]
         upd = sa.update(tasks).where(t.id == bindparam("b_id"))
@@ -490,9 +496,8 @@ class Transaction(Reader):
 
     def _log_removals(self, task_ids: Sequence[int]) -> None:
         if task_ids:
-            self._conn.execute(
-                sa.insert(removals), [{"task_id": int(i), "seq": self.seq} for i in task_ids]
-            )
+            _insert_rows(self._conn, removals,
+                         [{"task_id": int(i), "seq": self.seq} for i in task_ids])
 
     def remove_tasks(self, task_ids: Sequence[int]) -> list[int]:
         """Delete tasks (their vectors, references and file keys go with them); returns the
@@ -666,6 +671,5 @@ class Transaction(Reader):
             pairs = given.items() if isinstance(given, Mapping) else ((r, False) for r in given)
             for ref_id, resolved in dict(pairs).items():
                 rows.append({"task_id": int(task_id), "ref_id": ref_id, "resolved": bool(resolved)})
-        if rows:
-            self._conn.execute(sa.insert(subtree_refs), rows)
+        _insert_rows(self._conn, subtree_refs, rows)
         self.dirty = True
