@@ -59,9 +59,10 @@ def _kb(ctx: click.Context, **kwargs: Any):
 
 
 def _table(rows: list[list[str]], header: list[str]) -> None:
-    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
-    for row in [header, *rows]:
-        click.echo("  ".join(str(x).ljust(w) for x, w in zip(row, widths, strict=True)).rstrip())
+    from taskkb.views import table_lines
+
+    for line in table_lines(rows, header):
+        click.echo(line)
 
 
 @cli.command()
@@ -239,18 +240,10 @@ def similar(ctx: click.Context, query_file: str | None, tree_id: str | None,
 
         click.echo(json.dumps(results_json(results, explain)))
         return
-    fused = method in ("hybrid", "lexical") and measure != "magnitude"
-    header = ["rank", "id", "tree", "category", "score" if fused else "angular"]
-    if measure == "magnitude":
-        header.append("magnitude")
-    rows = []
-    for r in results:
-        row = [str(r.rank), str(r.id), r.tree, r.category or "-",
-               f"{r.score if fused else r.angular:.4f}"]
-        if measure == "magnitude":
-            row.append(f"{r.magnitude:.4f}" if r.magnitude is not None else "-")
-        rows.append(row)
-    _table(rows, header)
+    from taskkb.views import results_table
+
+    for line in results_table(results, method, measure):
+        click.echo(line)
     if explain:
         for r in results:
             click.echo(f"\n{r.rank}. {r.tree} (id {r.id})")

@@ -22,7 +22,7 @@ from taskkb.location import index_dir_of, index_file, lexical_file, sqlite_file
 from taskkb.store.lookups import Lookups
 
 if TYPE_CHECKING:
-    from taskkb.kb import Result
+    from taskkb.ranking import Result
 
 SCHEMA_HEAD = "0003"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
 
@@ -58,7 +58,7 @@ def _answer(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
 
     from taskkb.encoders.words import word_model_identity
     from taskkb.index import FlatVectors
-    from taskkb.kb import Result, rank_hits
+    from taskkb.ranking import Result, rank_hits
 
     if lookups.schema_version() != SCHEMA_HEAD:
         return None
@@ -106,9 +106,8 @@ def _hybrid(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     indexes, when both reflect the store's revision."""
     from taskkb import hybrid
     from taskkb.fields import FIELDS_VERSION, stored_terms
-    from taskkb.kb.common import RERANK_POOL
-    from taskkb.kb.queries import fused_results, order_fused
     from taskkb.lexical import LexicalIndex
+    from taskkb.ranking import RERANK_POOL, fused_results, order_fused
 
     file = lexical_file(index_dir_of(path), "tree", FIELDS_VERSION)
     if not file.exists():

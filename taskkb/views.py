@@ -34,6 +34,30 @@ def results_json(results: Iterable[Result], explain: bool = False) -> list[dict[
     return [result_json(r, explain) for r in results]
 
 
+def table_lines(rows: Sequence[Sequence[str]], header: Sequence[str]) -> list[str]:
+    """A plain-text table: columns padded to their widest cell, trailing blanks cut."""
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+    return ["  ".join(str(x).ljust(w) for x, w in zip(row, widths, strict=True)).rstrip()
+            for row in [header, *rows]]
+
+
+def results_table(results: Iterable[Result], method: str, measure: str) -> list[str]:
+    """The answers of ``similar`` as ``taskkb similar`` prints them: rank, id, tree,
+    category, the fused score (hybrid, lexical) or Eq. (4), and Eq. (5) when asked."""
+    fused = method in ("hybrid", "lexical") and measure != "magnitude"
+    header = ["rank", "id", "tree", "category", "score" if fused else "angular"]
+    if measure == "magnitude":
+        header.append("magnitude")
+    rows = []
+    for r in results:
+        row = [str(r.rank), str(r.id), r.tree, r.category or "-",
+               f"{r.score if fused else r.angular:.4f}"]
+        if measure == "magnitude":
+            row.append(f"{r.magnitude:.4f}" if r.magnitude is not None else "-")
+        rows.append(row)
+    return table_lines(rows, header)
+
+
 def task_json(task: StoredTask, tree: Tree) -> dict[str, Any]:
     """A stored task with its tree (``taskkb show --json``)."""
     return {"id": task.id, "tree": task.tree_id, "source": task.source,

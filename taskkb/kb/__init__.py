@@ -42,15 +42,14 @@ from taskkb.kb.common import (
     SEARCH_METHODS,
     TYPICAL_FILE_BYTES,
     IngestReport,
-    Measure,
-    Result,
     _Pending,
     subtree_ids,
     unlink,
     unresolved_ids,
 )
 from taskkb.kb.indexes import IndexesMixin, _LiveIndex
-from taskkb.kb.queries import QueriesMixin, rank_hits
+from taskkb.kb.queries import QueriesMixin
+from taskkb.ranking import Measure, Result, rank_hits
 
 
 @contextlib.contextmanager

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 from taskkb.tree import Kind, Node, Tree
 
@@ -13,7 +13,6 @@ if TYPE_CHECKING:
     from taskkb.encoders.identity import ModelIdentity
     from taskkb.ingestion import PreparedTree
 
-Measure = Literal["angular", "magnitude"]
 SEARCH_METHODS = ("hybrid", "lexical", "word", "sentence", "typed")
 """What ``similar`` accepts: the paper's dense methods, the lexical index, or both fused."""
 DEFAULT_SEARCH = "hybrid"
@@ -22,42 +21,8 @@ MANIFEST_NAME = "manifest.json"
 DEFAULT_BATCH = 1000  # files per transaction, at most, by default
 BATCH_BYTES = 1_500_000  # ... and about this much XML: a batch of 100-tree files is short
 TYPICAL_FILE_BYTES = 1_300  # the one-tree files the worker threshold was measured on
-# How many angular neighbours the magnitude measure re-ranks, per answer wanted.
-RERANK_POOL = 5
 MAX_RESOLVE_ROUNDS = 16
 COLLECT_EVERY = 16  # batches between two young garbage collections during an ingest
-
-
-@dataclass(frozen=True)
-class Result:
-    """One answer of :meth:`KnowledgeBase.similar`.
-
-    ``score`` is the measure asked for: angular similarity (Eq. 4) by default, magnitude
-    similarity (Eq. 5) with ``measure="magnitude"``; for ``method="hybrid"`` the fused score
-    (:mod:`taskkb.hybrid`), for ``"lexical"`` the TF-IDF cosine. ``angular`` and
-    ``magnitude`` are the dense method's (``magnitude`` is None for ``"lexical"``, which has
-    no dense vector). ``explain`` (with ``explain=True``) says why the task came back: the
-    terms, actions and sub-trees query and task share, and each signal's score and rank.
-    """
-
-    rank: int
-    id: int
-    tree: str
-    category: str | None
-    score: float
-    angular: float
-    magnitude: float | None
-    source: str
-    explain: dict[str, Any] | None = None
-
-    @property
-    def name(self) -> str:
-        """The task's name: its tree ID."""
-        return self.tree
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``rank, id, tree, category, score`` (and the rest)."""
-        return asdict(self)
 
 
 @dataclass

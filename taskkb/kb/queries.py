@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from taskkb.errors import TaskKBError
@@ -12,19 +12,23 @@ from taskkb.tree import Tree
 if TYPE_CHECKING:
     import numpy as np
 
-    from taskkb.hybrid import Fused
     from taskkb.index import VectorIndex
     from taskkb.lexical import LexicalIndex, QueryVector
 
 from taskkb.kb.common import (
     DEFAULT_SEARCH,
     DENSE_FOR_HYBRID,
-    RERANK_POOL,
     SEARCH_METHODS,
-    Measure,
-    Result,
     subtree_ids,
     unresolved_ids,
+)
+from taskkb.ranking import (
+    RERANK_POOL,
+    Measure,
+    Result,
+    fused_results,
+    order_fused,
+    rank_hits,
 )
 
 
@@ -319,85 +323,6 @@ class QueriesMixin:
                                   magnitude, task.source))
         return results
 
-
-
-def _magnitudes(ids: Sequence[int], index: VectorIndex | None, vector: np.ndarray | None
-                ) -> dict[int, float | None]:
-    """Eq. (5) of the dense vectors of ``ids`` against the query's (None without one)."""
-    import numpy as np
-
-    from taskkb.similarity import magnitude_from_norms
-
-    if index is None or vector is None:
-        return dict.fromkeys(ids)
-    norms = index.norm_of(np.array(ids, dtype=np.int64))
-    magnitude = magnitude_from_norms(norms, float(np.linalg.norm(vector)))
-    return dict(zip(ids, magnitude.tolist(), strict=True))
-
-
-def order_fused(fused: list[Fused], k: int, measure: Measure, index: VectorIndex | None,
-                vector: np.ndarray | None) -> list[Fused]:
-    """The best ``k`` of a fused pool: as ranked, or re-ranked by Eq. (5) (ties: as
-    ranked)."""
-    if measure == "magnitude":
-        magnitude = _magnitudes([f.task_id for f in fused], index, vector)
-        order = sorted(range(len(fused)),
-                       key=lambda i: (-(magnitude[fused[i].task_id] or 0.0), i))
-        fused = [fused[i] for i in order]
-    return fused[:k]
-
-
-def fused_results(fused: list[Fused], rows: Mapping[int, tuple[str, str | None, str]],
-                  method: str, measure: Measure, index: VectorIndex | None,
-                  vector: np.ndarray | None) -> list[Result]:
-    """Results of fused answers; ``rows`` gives each task's (tree ID, category, source); a
-    task missing there (removed since) is left out."""
-    import numpy as np
-
-    from taskkb.similarity import angular_from_cosine
-
-    magnitude = _magnitudes([f.task_id for f in fused], index, vector)
-    results = []
-    for f in fused:
-        row = rows.get(f.task_id)
-        if row is None:
-            continue  # removed by another process since the index was caught up
-        cos = f.dense if method == "hybrid" else f.lexical
-        score = magnitude[f.task_id] if measure == "magnitude" else f.score
-        results.append(Result(len(results) + 1, f.task_id, row[0], row[1], float(score),
-                              float(angular_from_cosine(np.array(cos))),
-                              magnitude[f.task_id], row[2]))
-    return results
-
-
-def rank_hits(
-    index: VectorIndex,
-    vector: np.ndarray,
-    k: int,
-    measure: Measure,
-    *,
-    exclude: Iterable[int] = (),
-    allow: np.ndarray | None = None,
-) -> list[tuple[int, float, float, float]]:
-    """``(task id, score, angular, magnitude)`` of the best ``k`` by a measure (see
-    :meth:`KnowledgeBase.similar` for how magnitude re-ranks the angular neighbours)."""
-    import numpy as np
-
-    from taskkb.similarity import angular_from_cosine, magnitude_from_norms
-
-    pool = k * RERANK_POOL if measure == "magnitude" else k
-    hits = index.search(vector[None, :], pool, exclude=exclude, allow=allow)[0]
-    magnitude = magnitude_from_norms(index.norm_of(hits.ids), float(np.linalg.norm(vector)))
-    angular = angular_from_cosine(hits.cosine)
-    order = np.arange(len(hits.ids))
-    if measure == "magnitude":
-        order = np.lexsort((-angular, -magnitude))[:k]
-    return [
-        (int(hits.ids[i]),
-         float(magnitude[i] if measure == "magnitude" else angular[i]),
-         float(angular[i]), float(magnitude[i]))
-        for i in order
-    ]
 
 
 def _leaf_ids(tree: Tree) -> set[str]:

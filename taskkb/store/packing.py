@@ -8,7 +8,6 @@ no limit guess; a row that does not unpack is reported as a corrupt store, never
 
 from __future__ import annotations
 
-import hashlib
 import threading
 
 from taskkb.errors import TaskKBError
@@ -44,4 +43,6 @@ def unpack(data: bytes | memoryview) -> str:
 
 def text_hash(text: str) -> str:
     """SHA-256 (hex) of the UTF-8 text: a source's content address."""
+    import hashlib
+
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
