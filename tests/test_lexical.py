@@ -528,8 +528,8 @@ def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str)
     at = 25 + head_len
     vocab_at, at = at, at + head["vocab_bytes"]
     offsets = {}
-    for name, dtype, n in zip(("ids", "indptr", "idf", "rows", "counts", "weights", "offsets"),
-                              ("<i8", "<i8", "<f8", "<i4", "<f4", "<f4", "<i8"),
+    for name, dtype, n in zip(("ids", "indptr", "rows", "counts", "tf", "norm", "offsets"),
+                              ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8"),
                               head["lengths"], strict=True):
         offsets[name] = at
         at += np.dtype(dtype).itemsize * n

@@ -317,10 +317,12 @@ class IndexesMixin:
         """Throw the lexical indexes (every profile) away and build them again from the
         database; returns the tree profile's."""
         from taskkb.fields import PROFILES
+        from taskkb.lexical import delta_path
 
         for path in (self._lexical_path(p) for p in PROFILES):
             if path is not None:
                 path.unlink(missing_ok=True)
+                delta_path(path).unlink(missing_ok=True)
         self._lexical.clear()
         self._sync_lexicals(save=True, rebuild=True)
         return self._lexical["tree"]
