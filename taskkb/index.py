@@ -411,7 +411,10 @@ class FlatVectors(_IdTable):
 
         try:
             with open(path, "rb") as fh:
-                mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+                # Read-only, its pages mapped in one call (a scan touches them all;
+                # one fault per page costs more than the scan).
+                mapped = mmap.mmap(fh.fileno(), 0, flags=mmap.MAP_SHARED
+                                   | getattr(mmap, "MAP_POPULATE", 0), prot=mmap.PROT_READ)
             if mapped[: len(_MAGIC)] != _MAGIC:
                 raise ValueError("not a taskkb index file")
             at = len(_MAGIC)
@@ -459,7 +462,12 @@ class FlatVectors(_IdTable):
             if not query.any():
                 out.append(lowest_ids(self._ids, k, banned, allow))
                 continue
-            scores = self._unit[rows] @ query if len(rows) < len(mask) else self._unit @ query
+            if len(rows) * 4 < len(mask):  # a small allow list: only its rows
+                scores = self._unit[rows] @ query
+            else:  # a few left out: score every row (no copy of the mapped matrix)
+                scores = self._unit @ query
+                if len(rows) < len(mask):
+                    scores = scores[rows]
             cand = rows
             if len(rows) > k:  # every row within the band of the k-th best, ties included
                 kth = -np.partition(-scores, k - 1)[k - 1]

@@ -117,6 +117,10 @@ def answer(question: QuickQuestion) -> list[str] | None:
 def main() -> None:
     """Console-script entry point."""
     question = quick_question(sys.argv[1:], os.environ)
+    if question is not None and "numpy" not in sys.modules:
+        # One query is one matrix-vector product (about 2 ms at 100k on one core): the
+        # BLAS's extra threads cost more to start, and on a busy machine to wait for.
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     lines = None if question is None else answer(question)
     if lines is None:
         from taskkb.cli import main as cli_main
