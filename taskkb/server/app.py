@@ -408,10 +408,14 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         dense, lexical = needs(body.method, body.dense, explain=body.explain)
 
         def run(kb: KnowledgeBase) -> list:
-            if isinstance(query, int):
-                known(kb, query)
-            return kb.similar(query, body.k, method=body.method, measure=body.measure,
-                              category=body.category, explain=body.explain, dense=body.dense)
+            try:
+                return kb.similar(query, body.k, method=body.method, measure=body.measure,
+                                  category=body.category, explain=body.explain,
+                                  dense=body.dense)
+            except TaskKBError:
+                if isinstance(query, int):
+                    known(kb, query)  # an unknown id is a 404, checked only on failure
+                raise
 
         results = served.read(run, dense=dense, lexical=lexical)
         return {"query": echo, "results": _result_rows(served.kb, results, body.explain)}
