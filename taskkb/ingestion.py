@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import itertools
 import json
 import os
 import signal
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -284,7 +285,7 @@ def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, Embedding
 
 
 def prepared_chunks(
-    sources: Sequence[Source],
+    sources: Iterable[Source],
     methods: Mapping[str, EmbeddingMethod],
     *,
     jobs: int | None = None,
@@ -294,25 +295,27 @@ def prepared_chunks(
 ) -> Iterator[PreparedChunk]:
     """The inputs, prepared, chunk by chunk in input order.
 
-    With workers, ``ahead`` files (a batch: what the consumer takes before it writes) and
-    two chunks per worker are in flight ahead of the consumer, so the workers go on while it
-    writes and memory stays bounded whatever the number of files. When the chunk asked for
-    is not ready, this process prepares the next chunk not yet handed out rather than wait:
-    it has a CPU of its own, and one process per CPU, no more, is what runs fastest.
-    ``work`` is the input's size in typical one-tree files (a file of 100 trees counts
-    for about 100), when it is larger than the number of files: it decides, with ``jobs``,
+    ``sources`` is read as it goes (an iterator is fine: nothing here grows with the number
+    of files). With workers, ``ahead`` files (a batch: what the consumer takes before it
+    writes) and two chunks per worker are in flight ahead of the consumer, so the workers go
+    on while it writes and memory stays bounded whatever the number of files. When the
+    chunk asked for is not ready, this process prepares the next chunk not yet handed out
+    rather than wait: it has a CPU of its own, and one process per CPU, no more, is what
+    runs fastest. A chunk with standard input in it is always prepared here. ``work`` is
+    the input's size in typical one-tree files (a file of 100 trees counts for about 100),
+    when it is larger than the number of files a sequence has: it decides, with ``jobs``,
     whether workers are worth starting.
     """
-    workers = worker_count(jobs, max(len(sources), work), methods, sources)
+    probe = sources if isinstance(sources, Sequence) else ()
+    workers = worker_count(jobs, max(len(probe), work), methods, probe)
     if workers == 0:
         # In this process alone, a chunk is a whole batch, as the embedding batch always was
         # (the sentence encoder's last bits depend on what else is in its batch).
-        size = max(chunk_size, ahead)
-        for start in range(0, len(sources), size):
-            yield prepare_sources(sources[start : start + size], methods)
+        for chunk in _chunked(sources, max(chunk_size, ahead)):
+            yield prepare_sources(chunk, methods)
         return
-    chunks = [list(sources[i : i + chunk_size]) for i in range(0, len(sources), chunk_size)]
-    workers = min(workers, len(chunks))
+    if probe:
+        workers = min(workers, -(-len(probe) // chunk_size))
 
     import multiprocessing
     from concurrent.futures import Future, ProcessPoolExecutor
@@ -325,20 +328,37 @@ def prepared_chunks(
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
                                initializer=_init_worker,
                                initargs=(os.getpid(), dict(methods)))
+    chunks = _chunked(sources, chunk_size)
+
+    def hand_out(prepare_here: bool) -> bool:
+        """The next chunk to a worker (or prepared here); False when there is none."""
+        nonlocal handed
+        chunk = next(chunks, None)
+        if chunk is None:
+            return False
+        if prepare_here or any(s.path is None for s in chunk):
+            slots[handed] = prepare_sources(chunk, methods)
+        else:
+            slots[handed] = pool.submit(_prepare_in_worker, chunk)
+        handed += 1
+        return True
+
     try:
         slots: dict[int, Future[PreparedChunk] | PreparedChunk] = {}
         handed = 0  # chunks handed out so far (to a worker, or prepared here)
-        for i in range(len(chunks)):
-            while handed < len(chunks) and len(slots) < window:
-                slots[handed] = pool.submit(_prepare_in_worker, chunks[handed])
-                handed += 1
+        i = 0
+        while True:
+            while len(slots) < window and hand_out(False):
+                pass
+            if i not in slots:
+                return  # every chunk was handed out and given back
             item = slots.pop(i)
             if isinstance(item, Future):
-                while not item.done() and handed < len(chunks) and len(slots) < window:
-                    slots[handed] = prepare_sources(chunks[handed], methods)
-                    handed += 1
+                while not item.done() and len(slots) < window and hand_out(True):
+                    pass
                 item = item.result()
             yield item
+            i += 1
     except BrokenProcessPool:
         raise TaskKBError(
             "an ingest worker process died (killed, or out of memory); every batch "
@@ -346,6 +366,13 @@ def prepared_chunks(
         ) from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _chunked(items: Iterable[Source], size: int) -> Iterator[list[Source]]:
+    """Consecutive lists of ``size`` items (the last may be shorter), read as they go."""
+    it = iter(items)
+    while chunk := list(itertools.islice(it, size)):
+        yield chunk
 
 
 __all__ = [

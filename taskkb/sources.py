@@ -24,18 +24,20 @@ class Source:
 
 
 def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> Iterator[Source]:
-    """Every tree file the inputs name, in a stable order, each once.
+    """Every tree file the inputs name, in a stable order, each once, as it is found.
 
     A directory is walked recursively for files with one of ``suffixes``; a pattern with
     ``*``, ``?`` or ``[`` is a glob (``**`` recursive); ``-`` is standard input; a plain file is
-    taken whatever its suffix. A name that matches nothing is the user's mistake. Names are
-    spelled as :class:`pathlib.Path` spells them (``./a//b.xml`` is ``a/b.xml``), built as
-    plain strings: a ``Path`` per file is a measurable part of a bulk ingest.
+    taken whatever its suffix. A name that matches nothing is the user's mistake, raised
+    here, before any file is given. Names are spelled as :class:`pathlib.Path` spells them
+    (``./a//b.xml`` is ``a/b.xml``), built as plain strings: a ``Path`` per file is a
+    measurable part of a bulk ingest. Files are given as the walk finds them, so nothing
+    here grows with the number of files of one directory tree.
     """
-    seen: set[str] = set()
+    items: list[tuple[str, list[str]]] = []
     for item in inputs:
         if item == STDIN:
-            yield Source(STDIN, None)
+            items.append((item, []))
             continue
         if any(c in item for c in "*?["):
             matches = sorted(glob.glob(item, recursive=True))
@@ -45,30 +47,43 @@ def expand(inputs: Iterable[str], suffixes: tuple[str, ...] = TREE_SUFFIXES) -> 
         else:
             candidates = [str(Path(item))]
         for path in candidates:
-            if os.path.isdir(path):
-                files = _walk(path, suffixes)
-            elif os.path.exists(path):
-                files = [path]
-            else:
+            if not os.path.exists(path):
                 raise TaskKBError(f"{path}: no such file or directory")
+        items.append((item, candidates))
+    # Only inputs that can name a file twice (several of them, or a glob, which may match a
+    # directory and files inside it) need the set of files seen: one directory's walk
+    # names each file once, and then nothing grows with the number of files.
+    once = len(items) == 1 and len(items[0][1]) <= 1
+    return _expanded(items, suffixes, None if once else set())
+
+
+def _expanded(items: list[tuple[str, list[str]]], suffixes: tuple[str, ...],
+              seen: set[str] | None) -> Iterator[Source]:
+    for item, candidates in items:
+        if item == STDIN:
+            yield Source(STDIN, None)
+            continue
+        for path in candidates:
+            files = _walk(path, suffixes) if os.path.isdir(path) else iter([path])
             for f in files:
-                # abspath, not realpath: no system call per file (a file reached through a
-                # link is still stored once: its content hash is the same).
-                key = os.path.abspath(f)
-                if key not in seen:
+                if seen is not None:
+                    # abspath, not realpath: no system call per file (a file reached
+                    # through a link is still stored once: its content hash is the same).
+                    key = os.path.abspath(f)
+                    if key in seen:
+                        continue
                     seen.add(key)
-                    yield Source(f, f)
+                yield Source(f, f)
 
 
-def _walk(root: str, suffixes: tuple[str, ...]) -> list[str]:
-    found: list[str] = []
+def _walk(root: str, suffixes: tuple[str, ...]) -> Iterator[str]:
+    """The tree files under ``root``, directory by directory (each one's names sorted)."""
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         base = str(Path(dirpath))  # one Path per directory, as Path(dirpath) / name spells it
         for name in sorted(filenames):
             if name.lower().endswith(suffixes):
-                found.append(name if base == "." else os.path.join(base, name))
-    return found
+                yield name if base == "." else os.path.join(base, name)
 
 
 def mean_file_bytes(sources: Sequence[Source], samples: int = 64) -> float:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from test_kb import tree_xml, write_library
 
+from taskkb.errors import TaskKBError
 from taskkb.formats import read_text, write_json
 from taskkb.ingestion import prepare_sources, prepared_chunks, worker_count
 from taskkb.kb import KnowledgeBase
@@ -279,3 +280,50 @@ def test_a_non_utf8_file_name_and_a_lone_surrogate_are_rejected_files(tmp_path: 
     for r in report.rejected:  # printable: what the command line shows
         r["file"].encode("utf-8")
         r["reason"].encode("utf-8")
+
+
+def test_an_ingest_longer_than_its_look_ahead_stores_the_same(monkeypatch: pytest.MonkeyPatch,
+                                                               tmp_path: Path):
+    """Past the look-ahead the files are streamed to the workers, and the workers start
+    whatever the count: the same knowledge base as one process with every file listed."""
+    import taskkb.kb as kb_module
+
+    lib = mixed_library(tmp_path / "in")
+    with KnowledgeBase(tmp_path / "serial.sqlite", index_dir=tmp_path / "i1") as serial:
+        r1 = serial.ingest([str(lib)], batch_size=7, jobs=0)
+        want = snapshot(serial)
+    monkeypatch.setattr(kb_module, "LOOKAHEAD_FILES", 5)
+    with KnowledgeBase(tmp_path / "streamed.sqlite", index_dir=tmp_path / "i2") as kb:
+        r2 = kb.ingest([str(lib)], batch_size=7)  # default jobs: workers, streamed
+        got = snapshot(kb)
+    assert r1.files > 5 * 3
+    assert report_fields(r2) == report_fields(r1)
+    assert got == want
+
+
+def test_chunks_from_an_iterator_and_standard_input_prepared_here(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    import io
+    import sys
+
+    write_library(tmp_path, 20, seed=21)
+    sources = list(expand([str(tmp_path)]))
+    stdin_text = (tmp_path / sorted(p.name for p in tmp_path.glob("*.xml"))[0]).read_bytes()
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(stdin_text)))
+    mixed = [*sources[:9], Source("-", None), *sources[9:]]
+    methods = {"word": get_method("word")}
+    got = [f for c in prepared_chunks(iter(mixed), methods, jobs=2, chunk_size=4)
+           for f in c.files]
+    assert [f.name for f in got] == [s.name for s in mixed]
+    assert got[9].error is None and got[9].trees
+    assert got[9].trees[0].content_hash == got[0].trees[0].content_hash
+
+
+def test_expand_names_a_missing_input_before_any_file(tmp_path: Path):
+    write_library(tmp_path / "ok", 3, seed=22)
+    with pytest.raises(TaskKBError, match="no such file"):
+        expand([str(tmp_path / "ok"), str(tmp_path / "missing.xml")])  # not iterated yet
+    with pytest.raises(TaskKBError, match="no file matches"):
+        expand([str(tmp_path / "ok"), str(tmp_path / "*.nothing")])
+    once = list(expand([str(tmp_path / "ok"), str(tmp_path / "ok"), str(tmp_path / "ok/*")]))
+    assert len(once) == 3  # overlapping inputs: each file once

@@ -14,8 +14,10 @@ ingest leaves a consistent knowledge base and running it again finishes the job.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -37,6 +39,7 @@ from taskkb.kb.common import (
     COLLECT_EVERY,
     DEFAULT_BATCH,
     DEFAULT_SEARCH,
+    LOOKAHEAD_FILES,
     MANIFEST_NAME,
     MAX_RESOLVE_ROUNDS,
     SEARCH_METHODS,
@@ -203,7 +206,7 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         for a large ingest; 0: none; see :mod:`taskkb.ingestion`).
         """
         from taskkb.ingestion import DEFAULT_CHUNK, prepared_chunks
-        from taskkb.sources import expand, mean_file_bytes
+        from taskkb.sources import Source, expand, mean_file_bytes
 
         if batch_size is not None and batch_size < 1:
             raise TaskKBError("batch size must be at least 1")
@@ -211,30 +214,36 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
             raise TaskKBError("jobs must be 0 (no worker processes) or more")
         inputs = list(inputs)
         labels = _manifest_labels(inputs)
-        sources = list(expand(inputs))
+        # The files are read as they are found: only the first LOOKAHEAD_FILES are held, to
+        # size the batches and the workers (nothing grows with the number of files).
+        found = expand(inputs)
+        head = list(itertools.islice(found, LOOKAHEAD_FILES))
+        sources: Iterable[Source] = (head if len(head) < LOOKAHEAD_FILES
+                                     else itertools.chain(head, found))
         report = IngestReport()
         tags = tuple(tags)
-        file_bytes = mean_file_bytes(sources)
+        file_bytes = mean_file_bytes(head)
         if batch_size is None:
             batch_size = max(1, min(DEFAULT_BATCH, int(BATCH_BYTES // max(file_bytes, 1.0))))
+        # More files than the look-ahead: a large ingest, whatever their size.
+        work = (int(len(head) * file_bytes / TYPICAL_FILE_BYTES) if sources is head
+                else sys.maxsize // 2)
         chunks = prepared_chunks(sources, self._method_map(methods), jobs=jobs,
                                  chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size,
-                                 work=int(len(sources) * file_bytes / TYPICAL_FILE_BYTES))
+                                 work=work)
         files = ((got, chunk.models) for chunk in chunks for got in chunk.files)
         # closing(): the worker processes end with the last batch, not when the generator
         # is garbage-collected (and at once on an error).
         with contextlib.closing(chunks), _collector_paused() as between_batches:
-            for start in range(0, len(sources), batch_size):
-                chunk_sources = sources[start : start + batch_size]
+            while batch := list(itertools.islice(files, batch_size)):
                 pending: list[_Pending] = []
                 prune: dict[str, set[str]] = {}
-                for src in chunk_sources:
-                    got, models = next(files)
+                for got, models in batch:
                     report.files += 1
                     if got.error is not None:
                         report.rejected.append({"file": got.name, "reason": got.error})
                         continue
-                    label = (labels.get(os.path.realpath(src.path)) if labels and src.path
+                    label = (labels.get(os.path.realpath(got.name)) if labels and got.has_path
                              else None)
                     cat = category if category is not None else (label or {}).get("category")
                     file_tags = tags or tuple((label or {}).get("tags", ()))
@@ -249,7 +258,7 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                         self._write_batch(tx, pending, methods, report, prune)
                 between_batches()
                 if progress is not None:
-                    progress(len(chunk_sources))
+                    progress(len(batch))
         report.unresolved = self.store.unresolved_refs()
         for name in methods:
             self.sync_index(name, save=True)

@@ -21,6 +21,7 @@ MANIFEST_NAME = "manifest.json"
 DEFAULT_BATCH = 1000  # files per transaction, at most, by default
 BATCH_BYTES = 1_500_000  # ... and about this much XML: a batch of 100-tree files is short
 TYPICAL_FILE_BYTES = 1_300  # the one-tree files the worker threshold was measured on
+LOOKAHEAD_FILES = 4_096  # files an ingest holds to size its batches and workers
 MAX_RESOLVE_ROUNDS = 16
 COLLECT_EVERY = 16  # batches between two young garbage collections during an ingest
 
