@@ -782,7 +782,14 @@ class LexicalIndex:
         wrongly."""
         path.parent.mkdir(parents=True, exist_ok=True)
         main = self.main
-        if _generation_of(path) != main.generation:
+        on_disk = _generation_of(path)
+        if on_disk != main.generation:
+            if on_disk is not None and not self.alone:
+                # Another process's main file (folded or rebuilt since this one was read),
+                # with its delta: a consistent pair at its revision, which a reader catches
+                # up from. Not replaced by a whole main file for a small change (two
+                # servers would write their main files in turn).
+                return
             _save_main(path, main, self.revision if self.alone else main.revision,
                        self._view.norm if self.alone else None)
         extra = delta_path(path)

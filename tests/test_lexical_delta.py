@@ -218,6 +218,29 @@ def test_a_delta_for_another_main_file_is_left_out(tmp_path: Path) -> None:
     assert back.alone and back.revision == 5 and back.ids.tolist() == sorted(docs)
 
 
+def test_a_delta_over_another_processs_main_file_leaves_that_pair_alone(tmp_path: Path
+                                                                       ) -> None:
+    """Two processes over one index directory: after one folds (a new main file), the other,
+    still on the old main segment, does not write its whole main file back for a small
+    change; the files on disk stay a consistent pair at the folder's revision."""
+    rng = np.random.default_rng(5)
+    docs = {i: random_doc(rng, TERMS) for i in range(1, 31)}
+    path = tmp_path / "x.idx"
+    LexicalIndex.build(sorted(docs.items()), revision=1).save(path)
+    one, two = LexicalIndex.load(path), LexicalIndex.load(path)
+    new = {40: random_doc(rng, TERMS)}
+    docs.update(new)
+    one = one.updated(new.items(), revision=2, fold=True)
+    one.save(path)
+    main = path.read_bytes()
+    two = two.updated(new.items(), revision=2, fold=False)
+    two.save(path)
+    assert path.read_bytes() == main and not delta_path(path).exists()
+    back = LexicalIndex.load(path)
+    assert back.revision == 2
+    assert_same_as_built(back, docs, rng)
+
+
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "tombstone", "count"])
 def test_a_damaged_delta_is_left_out(tmp_path: Path, damage: str) -> None:
     rng = np.random.default_rng(4)
