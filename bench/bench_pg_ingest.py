@@ -16,12 +16,18 @@ before it (the schema dropped and made again, the tables created by opening the 
 base: the same way), and the largest tables (``pg_total_relation_size``: heap, TOAST and
 indexes) of the last round; SQLite's is the file with its ``-wal``. The FAISS index directory
 is outside both databases and is not counted.
+
+CPU seconds of each round, since the wall clock of a shared machine counts time spent waiting
+for a core: this process (``time.process_time``), its worker processes (``RUSAGE_CHILDREN``,
+counted when they end, with the ingest) and, for PostgreSQL, the server's processes (from
+``/proc``, when the server runs on this machine and its ``postmaster.pid`` can be read).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -67,6 +73,43 @@ def pg_tables(url: str) -> list[tuple[str, int]]:
     return [(str(name), int(size)) for name, size in rows]
 
 
+def pg_server_pid(url: str) -> int | None:
+    """The postmaster's pid, when the server is local and its data directory readable."""
+    import sqlalchemy as sa
+
+    engine = sa.create_engine(url)
+    try:
+        with engine.connect() as conn:
+            data = conn.execute(sa.text("SHOW data_directory")).scalar_one()
+        return int(Path(data, "postmaster.pid").read_text().split()[0])
+    except (sa.exc.SQLAlchemyError, OSError, ValueError, IndexError):
+        return None
+    finally:
+        engine.dispose()
+
+
+def server_cpu(postmaster: int | None) -> float:
+    """User + system CPU seconds of the postmaster and its children (the backends), now."""
+    if postmaster is None:
+        return 0.0
+    total = 0
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            fields = Path("/proc", entry, "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(entry) == postmaster or int(fields[1]) == postmaster:
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def children_cpu() -> float:
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
+
+
 def main() -> None:
     import sqlalchemy as sa
 
@@ -86,6 +129,8 @@ def main() -> None:
     print(f"machine_speed loop before: {loop_seconds():.2f} s; {len(files)} files, "
           f"{in_bytes:,} bytes of XML; load average {os.getloadavg()[0]:.2f}")
     rates: dict[str, list[float]] = {k: [] for k in KINDS}
+    cpus: dict[str, list[tuple[float, float, float]]] = {k: [] for k in KINDS}
+    postmaster = pg_server_pid(args.pg)
     sizes: dict[str, list[int]] = {k: [] for k in KINDS}
     stored = 0
     tables: list[tuple[str, int]] = []
@@ -107,8 +152,12 @@ def main() -> None:
                 with KnowledgeBase(url, index_dir=work / f"index-{rep}-{len(kind)}") as kb:
                     empty = pg_size(args.pg) if kind == "postgresql" else 0
                     started = time.perf_counter()
+                    cpu0, kids0, srv0 = time.process_time(), children_cpu(), server_cpu(
+                        postmaster if kind == "postgresql" else None)
                     report = kb.ingest(files)
                     seconds = time.perf_counter() - started
+                    cpu = (time.process_time() - cpu0, children_cpu() - kids0,
+                           server_cpu(postmaster if kind == "postgresql" else None) - srv0)
                 if kind == "postgresql":
                     size = pg_size(args.pg) - empty
                     tables = pg_tables(args.pg)
@@ -118,18 +167,23 @@ def main() -> None:
                 stored = report.stored
                 rates[kind].append(report.stored / seconds)
                 sizes[kind].append(size)
+                cpus[kind].append(cpu)
                 print(f"{kind:<22} round {rep + 1}: {report.stored} trees, "
-                      f"{report.stored / seconds:,.0f} trees/s, {size:,} bytes", flush=True)
+                      f"{report.stored / seconds:,.0f} trees/s, {seconds:.2f} s wall, CPU s "
+                      f"main {cpu[0]:.2f} + workers {cpu[1]:.2f} + server {cpu[2]:.2f}, "
+                      f"{size:,} bytes", flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     median = {k: statistics.median(v) for k, v in rates.items()}
     target = 1.5 * (in_bytes + 200 * stored)
     print(f"\n{stored:,} trees, {in_bytes:,} bytes of XML: target 1.5 × (XML + 200 bytes per "
           f"tree) = {target:,.0f} bytes\n")
-    print("| store | median trees/s | ratio to SQLite | db bytes (largest round) | db / target |"
-          "\n|---|---|---|---|---|")
+    print("| store | median trees/s | ratio to SQLite | CPU s: main + workers + server "
+          "(medians) | db bytes (largest round) | db / target |\n|---|---|---|---|---|---|")
     for kind in KINDS:
+        m = [statistics.median(c[i] for c in cpus[kind]) for i in range(3)]
         print(f"| {kind} | {median[kind]:,.0f} | **{median[kind] / median['sqlite']:.2f}** "
+              f"| {m[0]:.2f} + {m[1]:.2f} + {m[2]:.2f} = {sum(m):.2f} "
               f"| {max(sizes[kind]):,} | {max(sizes[kind]) / target:.2f} |")
     paired = [pg / lite for pg, lite in zip(rates["postgresql"], rates["sqlite"], strict=True)]
     print("\nPostgreSQL / SQLite round by round: " + " / ".join(f"{r:.2f}" for r in paired)

@@ -85,6 +85,13 @@ class Transaction(Reader):
         self.dirty = False
         self._model_dims: dict[int, int] = {}
         self._released: set[int] = set()  # source ids that tasks stopped referring to
+        # Tasks that had no vector rows at all when this transaction inserted them (or deleted
+        # their vectors), and the (method, model, task) rows put for them since: a put for
+        # such a task has nothing to replace, and skips its DELETE (on PostgreSQL the DELETE
+        # of a thousand fresh tasks was a quarter of an ingest's time, on tables whose
+        # statistics lag: autovacuum analyzes a minute later).
+        self._bare: set[int] = set()
+        self._bare_put: set[tuple[str, int, int]] = set()
 
     def get_or_create_model(self, identity: ModelLike) -> StoredModel:
         """The model's row, recorded now if it is new."""
@@ -294,6 +301,7 @@ class Transaction(Reader):
                 new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
             for slot in live:
                 slot.id = new_ids[slot.hash]
+            self._bare.update(new_ids.values())
         if moved:
             # In key order: files come in path order, so the primary key grows at its right
             # end, whose B-tree pages split full (in a file's tree order, PostgreSQL's were
@@ -433,7 +441,14 @@ class Transaction(Reader):
                 sa.delete(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk)))
             self._conn.execute(
                 sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
+        self._now_bare(ids)
         self._log_removals(ids)
+
+    def _now_bare(self, task_ids: Iterable[int]) -> None:
+        """These tasks have no vector rows now (deleted by this transaction)."""
+        ids = set(task_ids)
+        self._bare |= ids
+        self._bare_put = {key for key in self._bare_put if key[2] not in ids}
 
     def _set_primary(self, slots: Sequence[_Slot]) -> None:
         """Point ``tasks.source`` of each slot at a source that still holds it."""
@@ -489,6 +504,7 @@ class Transaction(Reader):
                     updated_at=_utcnow())
         )
         self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id == task_id))
+        self._now_bare([task_id])
         self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id == task_id))
         self._log_removals([task_id])
         self.dirty = True
@@ -605,7 +621,10 @@ class Transaction(Reader):
         order = list(last)
         norms = np.linalg.norm(x.astype(np.float64), axis=1)
         e = embeddings.c
-        for chunk in _chunks(order):
+        stale = [tid for tid in order
+                 if tid not in self._bare or (method, model_id, tid) in self._bare_put]
+        self._bare_put.update((method, model_id, tid) for tid in order if tid in self._bare)
+        for chunk in _chunks(stale):
             self._conn.execute(
                 sa.delete(embeddings).where(
                     e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
