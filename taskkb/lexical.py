@@ -221,9 +221,10 @@ class _Segment:
             new_cols = mapping[counts.indices] if counts.nnz else np.zeros(0, np.int64)
             new_rows = np.repeat(new_row, lengths)
             new_count = np.asarray(counts.data, dtype=np.float32)
-            if unmoved and 4 * len(new_cols) < len(self.rows):
+            if unmoved and 64 * len(new_cols) < len(self.rows):
                 # A small write that moves no stored row (new ids after the old ones):
-                # insert the new postings where they belong.
+                # insert the new postings where they belong (a search per new posting:
+                # for a large segment, not for a delta a few times the write's size).
                 rows, all_counts, df = self._inserted(old_col, new_cols, new_rows, new_count,
                                                       len(all_vocab))
             else:

@@ -442,18 +442,28 @@ def test_weights_and_idf_are_scikit_learns_after_every_update() -> None:
                 assert got.get((i, t), 0.0) == pytest.approx(expected[r, c], abs=1e-6)
 
 
-def test_small_appends_merge_as_a_rebuild_would() -> None:
+def test_small_appends_merge_as_a_rebuild_would(monkeypatch) -> None:
     """A small write of new tasks after the stored ones takes the insertion path; its index
     equals a build of the final set, weight for weight."""
-    base = random_docs(40, 200, ids=list(range(1, 201)))
+    from taskkb.lexical import _Segment
+
+    inserted = []
+    plain = _Segment._inserted
+
+    def spy(self, *args):  # type: ignore[no-untyped-def]
+        inserted.append(len(args[1]))
+        return plain(self, *args)
+
+    monkeypatch.setattr(_Segment, "_inserted", spy)
+    base = random_docs(40, 1000, ids=list(range(1, 1001)))
     index = LexicalIndex.build(base)
     docs = dict(base)
     extra = [*TERMS, "zz-late", "aa-early"]  # new terms sort before and after the old ones
     for step in range(4):
-        added = random_docs(50 + step, 3, ids=[300 + 10 * step + j for j in range(3)],
+        added = random_docs(50 + step, 3, ids=[2000 + 10 * step + j for j in range(3)],
                             terms=extra)
         docs.update(added)
-        index = index.updated(added)
+        index = index.updated(added, fold=True)
         built = LexicalIndex.build(docs.items())
         assert index.ids.tolist() == built.ids.tolist()
         assert list(index.vocab) == list(built.vocab)
@@ -462,6 +472,7 @@ def test_small_appends_merge_as_a_rebuild_would() -> None:
         got, want = weight_table(index), weight_table(built)
         assert got.keys() == want.keys()
         assert all(got[k] == pytest.approx(want[k], abs=1e-6) for k in want)
+    assert len(inserted) == 4 and all(inserted)
 
 
 def test_comment_scan_on_hostile_text_is_linear_and_right() -> None:
