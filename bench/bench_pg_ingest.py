@@ -21,6 +21,14 @@ CPU seconds of each round, since the wall clock of a shared machine counts time 
 for a core: this process (``time.process_time``), its worker processes (``RUSAGE_CHILDREN``,
 counted when they end, with the ingest) and, for PostgreSQL, the server's processes (from
 ``/proc``, when the server runs on this machine and its ``postmaster.pid`` can be read).
+
+``--write-paths``: instead, only the store's write of the same trees (read once from a SQLite
+ingest, untimed), through each way of bulk inserting on PostgreSQL, alternated round by
+round: ``copy`` (binary ``COPY`` through psycopg 3: what the store does), ``executemany``
+(SQLAlchemy's executemany: psycopg 3's pipelined ``executemany``, the store before it) and
+``values`` (multi-row ``INSERT ... VALUES``, about 30,000 parameters a statement); SQLite's
+own path beside them for scale. Batches of 1,000 trees, each one transaction (tasks, their
+sources and file keys, and one vector per tree), as an ingest writes them.
 """
 
 from __future__ import annotations
@@ -33,7 +41,9 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -110,6 +120,85 @@ def children_cpu() -> float:
     return use.ru_utime + use.ru_stime
 
 
+def _values_rows(conn: Any, table: Any, rows: Sequence[Mapping[str, Any]]) -> bool:
+    """Multi-row ``INSERT ... VALUES``, at most about 30,000 parameters a statement."""
+    import sqlalchemy as sa
+
+    per = max(1, 30000 // len(rows[0]))
+    for start in range(0, len(rows), per):
+        conn.execute(sa.insert(table).values(list(rows[start : start + per])))
+    return True
+
+
+def write_paths(files: list[str], args: argparse.Namespace, in_bytes: int) -> None:
+    """Time the store's bulk write alone, path by path (see the module's docstring)."""
+    import numpy as np
+    import sqlalchemy as sa
+
+    import taskkb.store.sql as store_sql
+    from taskkb.kb import KnowledgeBase
+    from taskkb.store import TaskRecord, open_store
+
+    paths: dict[str, Any] = {"copy": store_sql._copy_rows,
+                             "executemany": lambda *_: False, "values": _values_rows}
+    work = Path(tempfile.mkdtemp(prefix="bench_pg_paths_"))
+    try:
+        with KnowledgeBase(str(work / "src.sqlite"), index_dir=work / "index") as kb:
+            kb.ingest(files)
+            ids = kb.store.task_ids()
+            tasks = kb.store.get_tasks(ids)
+            model = next(m for m in kb.store.models() if m.dim > 0)
+            vid, vectors = kb.store.get_embeddings("word", model.id, ids)
+        assert list(vid) == ids
+        records = [TaskRecord(t.tree_id, t.source, t.canonical_json, t.content_hash,
+                              t.source_xml, t.category, tuple(t.tags), dict(t.meta))
+                   for t in tasks]
+        print(f"{len(records):,} trees, {len(set(r.source_xml for r in records)):,} texts, "
+              f"word vectors of dim {vectors.shape[1]}")
+        postmaster = pg_server_pid(args.pg)
+        kinds = ["sqlite", *paths]
+        results: dict[str, list[tuple[float, float, float]]] = {k: [] for k in kinds}
+        for rep in range(args.repeat):
+            for kind in kinds if rep % 2 == 0 else kinds[::-1]:
+                if kind == "sqlite":
+                    url = f"sqlite:///{work / f'w{rep}.sqlite'}"
+                else:
+                    engine = sa.create_engine(args.pg)
+                    with engine.begin() as conn:
+                        conn.execute(sa.text("DROP SCHEMA public CASCADE; CREATE SCHEMA public"))
+                    engine.dispose()
+                    url = args.pg
+                    store_sql._copy_rows = paths[kind]
+                store = open_store(url)
+                try:
+                    wall0, cpu0 = time.perf_counter(), time.process_time()
+                    srv0 = server_cpu(postmaster if kind != "sqlite" else None)
+                    for start in range(0, len(records), 1000):
+                        with store.transaction() as tx:
+                            m = tx.get_or_create_model(model)
+                            out = tx.add_tasks(records[start : start + 1000])
+                            tx.put_vectors("word", m.id, [o.task_id for o in out],
+                                           np.asarray(vectors[start : start + 1000]))
+                    took = (time.perf_counter() - wall0, time.process_time() - cpu0,
+                            server_cpu(postmaster if kind != "sqlite" else None) - srv0)
+                finally:
+                    store.close()
+                    store_sql._copy_rows = paths["copy"]
+                results[kind].append(took)
+                print(f"{kind:<12} round {rep + 1}: {took[0]:.2f} s wall, CPU s "
+                      f"{took[1]:.2f} here + {took[2]:.2f} server", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"\n{len(records):,} trees ({in_bytes:,} bytes of XML), medians of "
+          f"{args.repeat} rounds:\n")
+    print("| path | wall s | CPU s here | CPU s server | CPU s total | trees/s (wall) |\n"
+          "|---|---|---|---|---|---|")
+    for kind, runs in results.items():
+        wall, here, srv = (statistics.median(r[i] for r in runs) for i in range(3))
+        print(f"| {kind} | {wall:.2f} | {here:.2f} | {srv:.2f} | {here + srv:.2f} "
+              f"| {len(records) / wall:,.0f} |")
+
+
 def main() -> None:
     import sqlalchemy as sa
 
@@ -119,6 +208,8 @@ def main() -> None:
     parser.add_argument("trees", type=Path, help="a directory of tree files")
     parser.add_argument("--n", type=int, default=5000)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--write-paths", action="store_true",
+                        help="time only the store's write, path by path (see above)")
     parser.add_argument("--pg", default=os.environ.get("TASKKB_TEST_PG_URL"),
                         help="PostgreSQL URL (default: $TASKKB_TEST_PG_URL)")
     args = parser.parse_args()
@@ -128,6 +219,10 @@ def main() -> None:
     in_bytes = sum(os.path.getsize(f) for f in files)
     print(f"machine_speed loop before: {loop_seconds():.2f} s; {len(files)} files, "
           f"{in_bytes:,} bytes of XML; load average {os.getloadavg()[0]:.2f}")
+    if args.write_paths:
+        write_paths(files, args, in_bytes)
+        print(f"\nmachine_speed loop after: {loop_seconds():.2f} s")
+        return
     rates: dict[str, list[float]] = {k: [] for k in KINDS}
     cpus: dict[str, list[tuple[float, float, float]]] = {k: [] for k in KINDS}
     postmaster = pg_server_pid(args.pg)
