@@ -25,8 +25,19 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except TaskKBError as exc:
             raise click.ClickException(str(exc)) from None
+        except BrokenPipeError:  # `taskkb similar ... | head -3`: the reader has gone
+            _quiet_stdout()
+            ctx.exit(1)
         except OSError as exc:  # unreadable file, full disk: the user's environment
             raise click.ClickException(f"{exc.filename or ''}: {exc.strerror or exc}") from None
+
+
+def _quiet_stdout() -> None:
+    """Standard output to /dev/null, so that nothing more is written to a closed pipe (not
+    even at exit, when Python flushes it)."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

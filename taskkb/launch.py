@@ -130,8 +130,9 @@ def main() -> None:
     try:
         sys.stdout.write("\n".join(lines) + "\n")
         sys.stdout.flush()
-    except BrokenPipeError:  # `taskkb similar --id 3 | head -1`
+    except BrokenPipeError:  # `taskkb similar --id 3 | head -1`: the reader has gone
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)  # as the CLI does
 
 
 if __name__ == "__main__":

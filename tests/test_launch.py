@@ -103,3 +103,18 @@ def test_answers_without_click_or_sqlalchemy(db: Path) -> None:
                          timeout=120, check=True).stdout
     assert out.splitlines()[-1] == "[]"
     assert out.splitlines()[0].split()[:2] == ["rank", "id"]
+
+
+@pytest.mark.parametrize("module", ["taskkb.launch", "taskkb.cli"])
+@pytest.mark.parametrize("extra", [[], ["--explain"]])  # the quick path, and the CLI's
+def test_a_closed_pipe_is_quiet(db: Path, module: str, extra: list[str]) -> None:
+    """`taskkb similar --id 5 | head -0`: no error message, no traceback, status 1."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TASKKB_")}
+    proc = subprocess.Popen([sys.executable, "-m", module, "--db", str(db), "similar",
+                             "--id", "5", *extra], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before anything is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1
+    assert err == ""
