@@ -109,6 +109,72 @@ def test_default_checksum_matches_independent_sha256_and_is_stable(_cache_dir: P
     assert ModelIdentity.from_dict(second.as_dict()) == second
 
 
+def test_default_vocabulary_cache_gives_the_parquet_words_in_row_order(_cache_dir: Path) -> None:
+    import pyarrow.parquet as pq
+
+    _npy, parquet = glove_files()
+    expected = pq.read_table(parquet).column("index").to_pylist()
+    wordsmod.clear_cache()
+    cold = load_word_vectors()  # no cache yet: read from the parquet file, then cached
+    files = list((_cache_dir / "vocabulary").iterdir())
+    assert [f.name for f in files] == [f"glove-6b-50d-{cold.identity.checksum[:32]}.txt"]
+    wordsmod.clear_cache()
+    warm = load_word_vectors()  # from the cache file
+    assert warm is not cold
+    assert cold.words == warm.words == expected
+    assert warm.index("grasp") == expected.index("grasp")
+    assert warm.identity == cold.identity
+    # and a process that finds the cache does not import pyarrow at all
+    code = ("import sys; from taskkb.encoders import load_word_vectors; wv = load_word_vectors(); "
+            "print(len(wv), wv.index('ball'), 'pyarrow' in sys.modules)")
+    env = {**os.environ, "TASKKB_CACHE_DIR": str(_cache_dir)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True)
+    assert out.stdout.split() == ["400000", str(expected.index("ball")), "False"]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "swap", "header", "garbage", "empty"])
+def test_damaged_vocabulary_cache_is_ignored_and_rewritten(_cache_dir: Path, damage: str) -> None:
+    wordsmod.clear_cache()
+    good = list(load_word_vectors().words)
+    (path,) = (_cache_dir / "vocabulary").iterdir()
+    data = path.read_bytes()
+    header, _, body = data.partition(b"\n")
+    if damage == "truncate":
+        data = data[: len(data) // 2]
+    elif damage == "swap":  # same length and count, two words exchanged: the digest differs
+        lines = body.split(b"\n")
+        lines[0], lines[1] = lines[1], lines[0]
+        data = header + b"\n" + b"\n".join(lines)
+    elif damage == "header":
+        data = b"taskkb-vocabulary/1 399999 " + header.split(b" ")[2] + b"\n" + body
+    elif damage == "garbage":
+        data = b"\xff\xfe not a vocabulary"
+    else:
+        data = b""
+    path.write_bytes(data)
+    assert wordsmod.read_vocabulary_cache(path, 400000) is None
+    wordsmod.clear_cache()
+    again = load_word_vectors()
+    assert again.words == good
+    assert wordsmod.read_vocabulary_cache(path, 400000) == good  # written again
+
+
+def test_vocabulary_cache_round_trip_and_refusals(tmp_path: Path) -> None:
+    path = tmp_path / "v" / "w.txt"
+    words = ["the", "é", "", "\u2028x", "b c"]
+    wordsmod.write_vocabulary_cache(path, words)
+    assert wordsmod.read_vocabulary_cache(path, len(words)) == words
+    assert wordsmod.read_vocabulary_cache(path, len(words) + 1) is None
+    assert wordsmod.read_vocabulary_cache(tmp_path / "absent.txt", 5) is None
+    other = tmp_path / "v" / "nl.txt"
+    wordsmod.write_vocabulary_cache(other, ["a", "b\nc"])  # a line break: not cached
+    assert not other.exists()
+    blocked = tmp_path / "file"
+    blocked.write_text("x")
+    wordsmod.write_vocabulary_cache(blocked / "sub" / "w.txt", words)  # unwritable: skipped
+
+
 def test_kv_is_a_gensim_view_over_the_same_matrix() -> None:
     from gensim.models import KeyedVectors
 
