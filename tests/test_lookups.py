@@ -88,3 +88,12 @@ def test_pyformat_keeps_literals() -> None:
     assert _pyformat("SELECT 1 WHERE a = :a AND b LIKE '5%' AND c::text = :c") == (
         "SELECT 1 WHERE a = %(a)s AND b LIKE '5%%' AND c::text = %(c)s")
 
+
+
+def test_is_empty(db_url: str) -> None:
+    kb = KnowledgeBase(db_url)
+    assert kb.store.is_empty() and kb.store.count() == 0
+    kb.ingest([str(ROOT / "corpus" / "train" / "cooking")])
+    assert not kb.store.is_empty() and kb.store.count() > 0
+    kb.remove_many(kb.store.task_ids())
+    assert kb.store.is_empty()

@@ -166,7 +166,7 @@ class QueriesMixin:
 
         if dense not in ("word", "typed", "sentence"):
             raise TaskKBError(f"unknown dense method {dense!r}: word, typed or sentence")
-        if self.count() == 0:
+        if self.store.is_empty():
             raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' first")
         if method == "lexical" and measure == "magnitude":
             raise TaskKBError("--measure magnitude needs a dense vector: use --method hybrid "
@@ -306,7 +306,7 @@ class QueriesMixin:
             raise TaskKBError(f"unknown measure {measure!r}: angular or magnitude")
         index = self.sync_index(method)
         if len(index) == 0:
-            if self.count() == 0:
+            if self.store.is_empty():
                 raise TaskKBError("the knowledge base has no tasks yet: run 'taskkb ingest' "
                                   "first")
             raise TaskKBError(f"no stored task has a {method!r} vector yet: run 'taskkb "

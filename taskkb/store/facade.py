@@ -236,6 +236,7 @@ class Store:
 
     revision = _read(Reader.revision)
     count = _read(Reader.count)
+    is_empty = _read(Reader.is_empty)
     get_task = _read(Reader.get_task)
     get_tasks = _read(Reader.get_tasks)
     get_task_summaries = _read(Reader.get_task_summaries)

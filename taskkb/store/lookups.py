@@ -31,6 +31,7 @@ Run = Callable[[str, Mapping[str, Any]], list[tuple]]
 
 SCHEMA_VERSION = "SELECT version_num FROM alembic_version"
 REVISION = "SELECT revision FROM meta WHERE id = 1"
+ANY_TASK = "SELECT 1 FROM tasks LIMIT 1"
 MODEL_ID = "SELECT id FROM models WHERE name = :name AND dim = :dim AND checksum = :checksum"
 VECTOR = ("SELECT vector FROM embeddings "
           "WHERE task_id = :task_id AND method = :method AND model_id = :model_id")
@@ -121,6 +122,10 @@ class Lookups:
         if row is None:
             raise ValueError("the store has no meta row")
         return int(row[0])
+
+    def is_empty(self) -> bool:
+        """Whether the store has no task (one row looked for, not a count)."""
+        return self._one(ANY_TASK) is None
 
     def model_id(self, name: str, dim: int, checksum: str) -> int | None:
         """The id of a stored model, or None."""

@@ -109,6 +109,10 @@ class Reader:
         """The store's generation: it grows with every committed change, by any process."""
         return self.lookups.revision()
 
+    def is_empty(self) -> bool:
+        """Whether there is no stored task (cheaper than ``count() == 0``)."""
+        return self.lookups.is_empty()
+
     def count(self) -> int:
         """Number of stored tasks."""
         return int(self._conn.execute(sa.select(sa.func.count()).select_from(tasks)).scalar_one())
