@@ -3,9 +3,9 @@
 Each task's weighted term counts (:mod:`taskkb.fields`) become one row. Weighting is
 scikit-learn's ``TfidfTransformer`` definition (sublinear tf ``1 + ln tf``, smooth idf
 ``ln((1 + n) / (1 + df)) + 1``, rows l2-normalised) over the whole knowledge base, computed
-here with numpy (:func:`tfidf_weights`; the tests check it against scikit-learn itself); the
-score of a task for a query is the cosine of the two TF-IDF vectors. Why TF-IDF rather than
-BM25 (bm25s), and how it scales, is in docs/methods.md.
+here with numpy (the tests check it against scikit-learn itself and an independent numpy
+TF-IDF); the score of a task for a query is the cosine of the two TF-IDF vectors. Why
+TF-IDF rather than BM25 (bm25s), and how it scales, is in docs/methods.md.
 
 The index is derived data, like the FAISS index (:mod:`taskkb.index`): per profile, a main
 file and a small delta file beside it (:func:`delta_path`), each written atomically, whose
@@ -336,7 +336,10 @@ def _row_norms(rows: np.ndarray, tf: np.ndarray, idf32_of_posting: np.ndarray, n
     the sum in float64 in posting (term) order: the same arithmetic whichever segment a
     row lives in, so that equal rows get equal norms."""
     w = np.multiply(tf, idf32_of_posting, dtype=np.float32)
-    return np.sqrt(np.bincount(rows, weights=np.square(w, dtype=np.float64), minlength=n))
+    w2 = w.astype(np.float64)
+    del w
+    w2 *= w2
+    return np.sqrt(np.bincount(rows, weights=w2, minlength=n))
 
 
 class LexicalIndex:
@@ -348,7 +351,7 @@ class LexicalIndex:
 
     def __init__(self, main: _Segment, delta: _Segment | None = None,
                  dead: np.ndarray | None = None, revision: int = 0, *,
-                 delta_main: np.ndarray | None = None, view: _View | None = None) -> None:
+                 delta_main: np.ndarray | None = None) -> None:
         self.main = main
         self.delta = delta if delta is not None else _Segment.empty()
         self.dead = dead if dead is not None else np.zeros(0, np.int64)  # main ids, sorted
@@ -356,7 +359,7 @@ class LexicalIndex:
         self.delta_main = (delta_main if delta_main is not None
                            else np.zeros(len(self.delta.vocab), np.int64))
         self.revision = revision
-        self._view_cache = view
+        self._view_cache: _View | None = None
         self._columns: dict[str, int] | None = None
         self._folded: LexicalIndex | None = None
 
@@ -841,11 +844,25 @@ def _empty_counts() -> Any:
 
 
 def _vocab_blob(vocab: Sequence[str]) -> tuple[bytes, np.ndarray]:
+    """The terms' UTF-8 bytes one after another, and where each starts (term i is
+    ``blob[offsets[i]:offsets[i + 1]]``)."""
+    if isinstance(vocab, list) and vocab:
+        # One join and one encode, the boundaries found by numpy (when no term holds the
+        # separator, as none of the analysed terms does).
+        joined = "\n".join(vocab)
+        if joined.count("\n") == len(vocab) - 1:
+            raw = joined.encode("utf-8")
+            cuts = np.flatnonzero(np.frombuffer(raw, dtype=np.uint8) == 10)
+            offsets = np.empty(len(vocab) + 1, dtype="<i8")
+            offsets[0] = 0
+            offsets[1:-1] = cuts - np.arange(len(cuts))
+            offsets[-1] = len(raw) - len(cuts)
+            return raw.replace(b"\n", b""), offsets
     terms = [t.encode("utf-8") for t in vocab]
     offsets = np.zeros(len(terms) + 1, dtype="<i8")
     offsets[1:] = np.cumsum(np.fromiter((len(t) for t in terms), dtype=np.int64,
                                         count=len(terms)))
-    return b"".join(terms), offsets  # term i is blob[offsets[i]:offsets[i + 1]]
+    return b"".join(terms), offsets
 
 
 def _write(path: Path, magic: bytes, head: dict[str, Any], blob: bytes,
@@ -1127,9 +1144,10 @@ def tfidf_weights(rows: np.ndarray, counts: np.ndarray, df: np.ndarray, n: int
     computes them (``tests/test_lexical.py`` checks it against scikit-learn): tf
     ``1 + ln(count)``, idf ``ln((1 + n) / (1 + df)) + 1``, each row scaled to unit norm.
     Written with numpy rather than called, because scikit-learn takes a second to import and
-    re-fits by rebuilding the whole matrix: catching the index up after a small write would
-    cost more than the write. The postings are in term order (``df[t]`` of them for term
-    ``t``), as the index stores them."""
+    re-fits by rebuilding the whole matrix. The postings are in term order (``df[t]`` of
+    them for term ``t``). The index itself no longer stores weights: it derives idf and row
+    norms from its segments (:class:`LexicalIndex`, same formula); this is the formula in
+    one piece, for a matrix held whole."""
     idf = np.log((1.0 + n) / (1.0 + df.astype(np.float64))) + 1.0
     w = np.log(np.asarray(counts, dtype=np.float32))
     w += 1.0

@@ -315,3 +315,14 @@ def test_a_catch_up_writes_the_delta_and_answers_as_a_rebuild(tmp_path: Path,
         assert not any(delta_path(f).exists() for f in paths.values())
         assert kb.check_lexical()["status"] == "ok"
         assert _answers(kb) == caught_up
+
+
+@pytest.mark.parametrize("vocab", [[], ["a"], ["ab", "élan", "über", "z"], ["x", "", "y"],
+                                   ["a\nb", "c"], ["\n"]])
+def test_vocabulary_bytes_are_the_terms_one_after_another(vocab: list[str]) -> None:
+    from taskkb.lexical import _vocab_blob
+
+    blob, offsets = _vocab_blob(vocab)
+    terms = [t.encode("utf-8") for t in vocab]
+    assert blob == b"".join(terms)
+    assert offsets.tolist() == [0, *np.cumsum([len(t) for t in terms]).tolist()]
