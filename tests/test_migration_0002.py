@@ -288,8 +288,13 @@ def test_kill_9_in_the_middle_of_an_upgrade_leaves_a_database_that_upgrades(
     started = _connected(clean, proc)
     assert proc.wait() == 0
     migration = time.monotonic() - started
+    pristine = tmp_path / "pristine.sqlite"
+    shutil.copy(db, pristine)
     killed_midway = 0
-    for fraction in (0.5, 0.3, 0.7, 0.1, 0.9, 0.6):
+    # Kills at several points of the measured time; a kill that came too late (the machine
+    # ran this upgrade faster than the timed one) found it committed: that file is put back
+    # as it was, and the next, earlier kill tries again.
+    for fraction in (0.5, 0.3, 0.7, 0.15, 0.9, 0.05, 0.6, 0.02):
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         _connected(db, proc)
@@ -304,7 +309,14 @@ def test_kill_9_in_the_middle_of_an_upgrade_leaves_a_database_that_upgrades(
             killed_midway += int(proc.returncode == -signal.SIGKILL)
         con.close()
         if version != "0001":
-            break
+            engine = sa.create_engine(f"sqlite:///{db}")
+            try:
+                assert _rows_0002(engine) == before  # committed whole
+            finally:
+                engine.dispose()
+            for suffix in ("-wal", "-shm"):
+                Path(f"{db}{suffix}").unlink(missing_ok=True)
+            shutil.copy(pristine, db)
     assert killed_midway >= 1, "no kill landed before the upgrade committed"
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
