@@ -120,8 +120,6 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
     Each tree comes with whether it may hold ``SubTree`` nodes (else its references need
     no walk)."""
     from taskkb.formats import DEFAULT_LIMITS, format_of, read_text
-    from taskkb.formats.safexml import read_bounded
-    from taskkb.sources import read_stdin
 
     has_path = source.path is not None
     try:
@@ -132,12 +130,22 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
                             "UTF-8 (it could not be stored or shown): rename the file"), []
     try:
         if source.path is None:
+            from taskkb.sources import read_stdin
+
             data = read_stdin(DEFAULT_LIMITS.max_bytes)
             doc = read_text(data, source=source.name)
         else:
+            from taskkb.formats.safexml import read_bounded
+
             data = read_bounded(source.path, DEFAULT_LIMITS)
-            doc = read_text(data, source=source.name, fmt=format_of(source.name),
-                            base_dir=os.path.dirname(source.path) or ".")
+            base_dir = os.path.dirname(source.path) or "."
+            fmt = format_of(source.name)
+            if fmt == "xml":  # what read_text does with it, one call less
+                from taskkb.formats.btcpp import read_btcpp
+
+                doc = read_btcpp(data, source.name, base_dir=base_dir, limits=DEFAULT_LIMITS)
+            else:
+                doc = read_text(data, source=source.name, fmt=fmt, base_dir=base_dir)
     except TaskKBError as exc:
         return PreparedFile(source.name, has_path, error=str(exc)), []
     except OSError as exc:

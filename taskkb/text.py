@@ -34,11 +34,18 @@ _PLACEHOLDER_NAMES = frozenset({"", "unnamed", "noname", "none", "null", "node",
 
 def split_identifier(text: str, lowercase: bool = True) -> list[str]:
     """Split an identifier or phrase into words (CamelCase, snake, kebab, digits, spaces)."""
+    return list(_split(text, lowercase))
+
+
+@lru_cache(maxsize=65536)
+def _split(text: str, lowercase: bool) -> tuple[str, ...]:
+    """:func:`split_identifier`, remembered: an ingest splits the same IDs over and over
+    (each node name that is new splits its node's ID again)."""
     words: list[str] = []
     for chunk in _SEPARATORS.split(text):
         if chunk:
             words.extend(_ASCII_WORD.findall(chunk) if chunk.isascii() else _split_chunk(chunk))
-    return [w.lower() for w in words] if lowercase else words
+    return tuple([w.lower() for w in words] if lowercase else words)
 
 
 def _split_chunk(chunk: str) -> list[str]:
@@ -102,8 +109,8 @@ def is_informative_name(node_id: str, name: str | None) -> bool:
     stripped = name.strip()
     if stripped.lower() in _PLACEHOLDER_NAMES:
         return False
-    id_words = split_identifier(node_id)
-    name_words = split_identifier(stripped)
+    id_words = _split(node_id, True)
+    name_words = _split(stripped, True)
     if not name_words or name_words == id_words:
         return False
     # Generated defaults: the ID followed by a number ("MoveBase_1", "MoveBase 2").
@@ -118,12 +125,12 @@ def is_informative_name(node_id: str, name: str | None) -> bool:
 def _words(
     node_id: str, name: str | None, policy: NamePolicy, lowercase: bool
 ) -> tuple[str, ...]:
-    words = split_identifier(node_id, lowercase)
+    words = list(_split(node_id, lowercase))
     if name is not None and (
         policy == "always" or (policy == "informative" and is_informative_name(node_id, name))
     ):
         seen = {w.lower() for w in words}
-        for w in split_identifier(name, lowercase):
+        for w in _split(name, lowercase):
             if w.lower() not in seen:
                 words.append(w)
                 seen.add(w.lower())

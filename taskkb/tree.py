@@ -244,24 +244,44 @@ def built_node(
 _KIND_JSON = {k: f',"kind":"{k.value}"' for k in Kind}
 
 
-def _node_json(node: Node) -> str:
-    """``json.dumps(node.to_dict(), sort_keys=True, separators=(",", ":"),
-    ensure_ascii=False)``, written directly (keys in sorted order: children, id, kind, name,
-    ports). Raises TypeError for a field that is not a string, as json would not."""
+def node_json(
+    kind: Kind,
+    node_id: str,
+    name: str | None,
+    ports: tuple[tuple[str, str], ...],
+    children_json: list[str] | None,
+) -> str:
+    """The canonical JSON of one node from its fields and its children's canonical JSON.
+
+    ``json.dumps(node.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)``,
+    written directly (keys in sorted order: children, id, kind, name, ports). Raises
+    TypeError for a field that is not a string, as json would not. A reader that builds a
+    tree bottom-up calls this as it goes (:func:`built_tree`); :meth:`Tree.canonical_json`
+    calls it for every node otherwise.
+    """
     quote = _quote
-    text = '{"id":' + quote(node.id) if not node.children else (
-        '{"children":[' + ",".join([_node_json(c) for c in node.children]) + '],"id":'
-        + quote(node.id)
+    text = '{"id":' + quote(node_id) if not children_json else (
+        '{"children":[' + ",".join(children_json) + '],"id":' + quote(node_id)
     )
-    text += _KIND_JSON[node.kind]
-    if node.name is not None:
-        text += ',"name":' + quote(node.name)
-    ports = node.ports
+    text += _KIND_JSON[kind]
+    if name is not None:
+        text += ',"name":' + quote(name)
     if ports:
         if len(ports) > 1 and len({k for k, _ in ports}) != len(ports):
             ports = tuple(sorted(dict(ports).items()))  # as dict() keeps them: last wins
         text += ',"ports":{' + ",".join([quote(k) + ":" + quote(v) for k, v in ports]) + "}"
     return text + "}"
+
+
+def _node_json(node: Node) -> str:
+    """:func:`node_json` of a node and, recursively, of its children."""
+    kids = node.children
+    return node_json(node.kind, node.id, node.name, node.ports,
+                     [_node_json(c) for c in kids] if kids else None)
+
+
+def _tree_json(tree_id: str, root_json: str) -> str:
+    return f'{{"format":"{CANONICAL_FORMAT}","id":{_quote(tree_id)},"root":{root_json}}}'
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,6 +290,9 @@ class Tree:
 
     id: str
     root: Node
+    # The canonical JSON, when the reader that built the tree wrote it on the way
+    # (:func:`built_tree`); not part of the value.
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         """The canonical form: ``{"format", "id", "root"}``."""
@@ -292,11 +315,13 @@ class Tree:
 
         The same text as ``json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
         ensure_ascii=False)``, written without building the dicts first (a third of the
-        time); a field that is not a string falls back to json itself.
+        time), or given by the reader that built the tree (:func:`built_tree`); a field that
+        is not a string falls back to json itself.
         """
+        if self._json is not None:
+            return self._json
         try:
-            return (f'{{"format":"{CANONICAL_FORMAT}","id":{_quote(self.id)},"root":'
-                    f"{_node_json(self.root)}}}")
+            return _tree_json(self.id, _node_json(self.root))
         except (TypeError, KeyError, AttributeError):
             return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"),
                               ensure_ascii=False)
@@ -343,3 +368,12 @@ class Tree:
     def walk(self) -> Iterator[tuple[Path, Node]]:
         """Every node with its path, pre-order."""
         return self.root.walk()
+
+
+def built_tree(tree_id: str, root: Node, root_json: str) -> Tree:
+    """A :class:`Tree` whose canonical JSON is already known: ``root_json`` must be
+    :func:`node_json` of ``root`` (a reader writing it bottom-up as it builds the nodes,
+    which costs less than a second walk). ``tree_id`` must be a string."""
+    tree = Tree(tree_id, root)
+    _set_field(tree, "_json", _tree_json(tree_id, root_json))
+    return tree

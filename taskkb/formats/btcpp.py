@@ -21,7 +21,16 @@ from taskkb import catalog
 from taskkb.errors import FormatError
 from taskkb.formats import DEFAULT_LIMITS, Document, FormatLimits
 from taskkb.formats.safexml import parse_xml, read_bounded
-from taskkb.tree import COMPOSITE_KINDS, LEAF_KINDS, Kind, Node, Tree, built_node
+from taskkb.tree import (
+    COMPOSITE_KINDS,
+    LEAF_KINDS,
+    Kind,
+    Node,
+    Tree,
+    built_node,
+    built_tree,
+    node_json,
+)
 
 # Tags of <TreeNodesModel> entries and of explicit-form nodes, with the kind they give.
 MODEL_TAGS: dict[str, Kind] = {
@@ -346,6 +355,20 @@ def _include(el: etree._Element, f: _File, base_dir: str | None, state: _State,
 
 
 _EXPLICIT_TAGS = catalog.EXPLICIT_TAGS
+_ACTION, _SUBTREE, _DECORATOR = Kind.ACTION, Kind.SUBTREE, Kind.DECORATOR
+
+# Leaves already built, shared by every file this process reads: (kind, or None for the
+# explicit form; tag; the attributes as written) -> (node, its canonical JSON). A leaf's node
+# follows from these alone (a SubTree leaf, whose kind depends on the tree it is in, is never
+# kept), and nodes are values, so sharing one between trees is safe. Bounded: the first
+# LEAF_MEMO_SIZE distinct leaves are kept (about 0.9 kB each), and no more.
+_LEAVES: dict[tuple, tuple[Node, str]] = {}
+LEAF_MEMO_SIZE = 16384
+# Kinds of compact-form tags in files without a <TreeNodesModel>, shared by those files:
+# then a kind follows from (tag, has children, whether the tag is a tree ID of the file)
+# alone (classify_compact). Files with a model keep a cache of their own.
+_KINDS_WITHOUT_MODEL: dict[tuple[str, bool, bool], Kind] = {}
+KINDS_CACHE_SIZE = 4096
 
 
 @dataclass
@@ -353,7 +376,9 @@ class _Builder:
     """Turns the ``<BehaviorTree>`` elements of one file into nodes, checking each one.
 
     On the ingest hot path: one pass over each element's attributes, kinds cached per
-    (tag, has children) for the file, and nodes made with :func:`built_node` once checked.
+    (tag, has children) for the file, leaves remembered across files (:data:`_LEAVES`),
+    nodes made with :func:`built_node` once checked, and each node's canonical JSON written
+    as it is built (the tree is given it: :func:`built_tree`).
     """
 
     model: Mapping[str, Kind]
@@ -362,80 +387,116 @@ class _Builder:
     chain: tuple[str, ...]
     tree_id: str = ""
     has_refs: bool = False  # a SubTree node was built: the trees need linking
-    kinds: dict[tuple[str, bool], Kind] = field(default_factory=dict)
+    kinds: dict[tuple[str, bool, bool], Kind] = field(default_factory=dict)
+    json: list[str] = field(default_factory=list)  # canonical JSON of the nodes just built
+
+    def __post_init__(self) -> None:
+        if not self.model:
+            if len(_KINDS_WITHOUT_MODEL) >= KINDS_CACHE_SIZE:
+                _KINDS_WITHOUT_MODEL.clear()
+            self.kinds = _KINDS_WITHOUT_MODEL
 
     def err(self, reason: str, line: int | None) -> FormatError:
         return _err(reason, self.source, line, self.chain)
 
-    def node(self, el: etree._Element) -> Node:
-        tag = el.tag
-        # (Comments and processing instructions are removed by the parser; the filter is
-        # for anything else that is not an element.)
-        kids = [c for c in el if c.tag.__class__ is str] if len(el) else ()
-        n = len(kids)
+    def node(self, el: etree._Element, tag: str) -> Node:
+        """The node of element ``el`` (whose tag is ``tag``); its canonical JSON is appended
+        to :attr:`json`."""
+        if len(el):
+            # (Comments and processing instructions are removed by the parser; the filter
+            # is for anything else that is not an element.)
+            kids: list[etree._Element] = []
+            tags: list[str] = []
+            for c in el:
+                t = c.tag
+                if t.__class__ is str:
+                    kids.append(c)
+                    tags.append(t)
+            n = len(kids)
+        else:
+            n = 0
         explicit = tag in _EXPLICIT_TAGS
         if not explicit:  # first, as before: a namespaced or structural tag is the error
-            kind = self.kinds.get((tag, n > 0)) or self._classify(el, tag, n > 0)
+            kind = (self.kinds.get((tag, n > 0, tag in self.tree_ids))
+                    or self._classify(el, tag, n > 0))
+        items = el.items()
+        if not n:
+            key = (None if explicit else kind, tag, *items)
+            known = _LEAVES.get(key)
+            if known is not None:
+                self.json.append(known[1])
+                return known[0]
         node_id: str | None = None
         name: str | None = None
         ports: list[tuple[str, str]] = []
-        for key, value in el.items():
-            if key == "ID":
-                node_id = value
-            elif key == "name":
-                name = value
-            elif key[0] == "{":
-                raise self.err(f"namespaced attribute {key!r} on <{tag}>", el.sourceline)
+        for item in items:
+            attr = item[0]
+            if attr == "ID":
+                node_id = item[1]
+            elif attr == "name":
+                name = item[1]
+            elif attr[0] == "{":
+                raise self.err(f"namespaced attribute {attr!r} on <{tag}>", el.sourceline)
             else:
-                ports.append((key, value))
+                ports.append(item)
         if explicit:
             if not node_id:
                 raise self.err(f"<{tag}> without an ID attribute", el.sourceline)
             kind = classify_explicit(tag, node_id)
         else:
             node_id = tag
-            if kind is Kind.SUBTREE and tag == self.tree_id and tag not in self.model:
-                kind = Kind.ACTION  # <X/> inside the tree X: an action, not recursion
+            if kind is _SUBTREE and tag == self.tree_id and tag not in self.model:
+                kind = _ACTION  # <X/> inside the tree X: an action, not recursion
+        if len(ports) > 1:
+            ports.sort()
+        port_tuple = tuple(ports)
         if n:
             if kind in LEAF_KINDS:
                 raise self.err(
                     f"{kind.value.lower()} {node_id!r} cannot have children (it has {n})",
                     el.sourceline,
                 )
-            if kind is Kind.SUBTREE:
+            if kind is _SUBTREE:
                 raise self.err(f"sub-tree reference {node_id!r} cannot have children",
                                el.sourceline)
-            if n != 1 and kind is Kind.DECORATOR:
+            if n != 1 and kind is _DECORATOR:
                 raise self.err(
                     f"decorator {node_id!r} must have exactly one child (it has {n})",
                     el.sourceline,
                 )
-            node = self.node
-            children = tuple([node(c) for c in kids])
-        else:
-            if kind is Kind.DECORATOR:
-                raise self.err(
-                    f"decorator {node_id!r} must have exactly one child (it has 0)",
-                    el.sourceline,
-                )
-            if kind in COMPOSITE_KINDS:
-                raise self.err(f"control node {node_id!r} has no children", el.sourceline)
-            if kind is Kind.SUBTREE:
-                self.has_refs = True
-            children = ()
-        if len(ports) > 1:
-            ports.sort()
-        return built_node(kind, node_id, name, tuple(ports), children)
+            out = self.json
+            mark = len(out)
+            children = tuple(map(self.node, kids, tags))
+            kids_json = out[mark:]
+            del out[mark:]
+            out.append(node_json(kind, node_id, name, port_tuple, kids_json))
+            return built_node(kind, node_id, name, port_tuple, children)
+        if kind is _DECORATOR:
+            raise self.err(
+                f"decorator {node_id!r} must have exactly one child (it has 0)",
+                el.sourceline,
+            )
+        if kind in COMPOSITE_KINDS:
+            raise self.err(f"control node {node_id!r} has no children", el.sourceline)
+        leaf = built_node(kind, node_id, name, port_tuple, ())
+        text = node_json(kind, node_id, name, port_tuple, None)
+        self.json.append(text)
+        if kind is _SUBTREE:
+            self.has_refs = True
+        elif key[0] is not _SUBTREE and len(_LEAVES) < LEAF_MEMO_SIZE:
+            _LEAVES[key] = (leaf, text)  # (not a <X/> inside tree X: the key's kind is its own)
+        return leaf
 
     def _classify(self, el: etree._Element, tag: str, has_children: bool) -> Kind:
-        """The kind of a compact-form tag, checked and classified once per file."""
+        """The kind of a compact-form tag, checked and classified once per file (once per
+        process for files without a model)."""
         if tag[0] == "{":
             raise self.err(f"namespaced element <{tag}> is not a behavior-tree node",
                            el.sourceline)
         if tag in catalog.STRUCTURAL_TAGS:
             raise self.err(f"<{tag}> cannot appear inside a tree", el.sourceline)
         kind = classify_compact(tag, has_children, self.model, self.tree_ids)
-        self.kinds[(tag, has_children)] = kind
+        self.kinds[(tag, has_children, tag in self.tree_ids)] = kind
         return kind
 
     def tree(self, tree_id: str, line: int | None, el: etree._Element) -> Tree:
@@ -447,7 +508,10 @@ class _Builder:
                 line,
             )
         self.tree_id = tree_id
-        return Tree(tree_id, self.node(kids[0]))
+        out = self.json
+        out.clear()
+        root = self.node(kids[0], kids[0].tag)
+        return built_tree(tree_id, root, out.pop())
 
 
 def read_btcpp(
