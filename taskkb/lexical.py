@@ -1023,11 +1023,29 @@ def _held(sorted_ids: np.ndarray, ids: np.ndarray) -> np.ndarray:
     return (sorted_ids[at] == ids) if len(sorted_ids) else np.zeros(len(ids), bool)
 
 
-def _main_head(path: Path) -> dict[str, Any] | None:
-    """The head of the main file at ``path``, read alone (None: no such file, or not one)."""
+def saved_revision(path: Path) -> int | None:
+    """The store revision the saved files at ``path`` reflect (its delta's, when there is
+    one for this main file), from their heads alone; None when there is no readable main
+    file. A damaged delta can claim a revision that :meth:`LexicalIndex.load` then does
+    not give: compare the loaded index's own."""
+    head = _main_head(path)
+    try:
+        if head is None:
+            return None
+        revision, generation = int(head["manifest"]["revision"]), head.get("generation")
+        extra = _main_head(delta_path(path), _DELTA_MAGIC)
+        if extra is not None and extra.get("base") == generation:
+            return int(extra["revision"])
+        return revision
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _main_head(path: Path, magic: bytes = _MAGIC) -> dict[str, Any] | None:
+    """The head of the file at ``path``, read alone (None: no such file, or not one)."""
     try:
         with open(path, "rb") as fh:
-            if fh.read(len(_MAGIC)) != _MAGIC:
+            if fh.read(len(magic)) != magic:
                 return None
             (n,) = np.frombuffer(fh.read(8), dtype="<i8")
             head = json.loads(fh.read(int(n)))
@@ -1158,4 +1176,5 @@ def tfidf_weights(rows: np.ndarray, counts: np.ndarray, df: np.ndarray, n: int
 
 
 __all__ = ["FOLD_FRACTION", "LexicalIndex", "LexicalManifest", "QueryVector", "Vocabulary",
-           "count_matrix", "delta_path", "stack_counts", "term_matrix", "tfidf_weights"]
+           "count_matrix", "delta_path", "saved_revision", "stack_counts", "term_matrix",
+           "tfidf_weights"]

@@ -326,3 +326,35 @@ def test_vocabulary_bytes_are_the_terms_one_after_another(vocab: list[str]) -> N
     terms = [t.encode("utf-8") for t in vocab]
     assert blob == b"".join(terms)
     assert offsets.tolist() == [0, *np.cumsum([len(t) for t in terms]).tolist()]
+
+
+def test_a_process_behind_reads_the_files_another_one_caught_up(tmp_path: Path) -> None:
+    """Two knowledge base objects over one store and index directory (two servers): after
+    one writes and catches the files up, the other, behind, reads those files instead of
+    analysing the new tasks again, and answers as a rebuild would."""
+    lib = tmp_path / "lib"
+    shutil.copytree(TRAIN / "cooking", lib / "cooking")
+    db, index_dir = tmp_path / "kb.sqlite", tmp_path / "index"
+    with KnowledgeBase(db, index_dir=index_dir) as writer, \
+            KnowledgeBase(db, index_dir=index_dir) as reader:
+        writer.ingest([str(lib)])
+        writer.similar("stir the soup", k=1)  # builds both profiles, saved
+        before = reader.sync_lexical()
+        shutil.copytree(TRAIN / "welding", lib / "welding")
+        writer.ingest([str(lib)])  # caught up and saved by the writer
+        analysed = []
+        plain = reader._lexical_counts
+
+        def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+            analysed.append(args[1:])
+            return plain(*args, **kwargs)
+
+        reader._lexical_counts = counted  # type: ignore[method-assign]
+        after = reader.sync_lexical()
+        assert analysed == [] and after is not before
+        assert after.revision == reader.store.revision() and len(after) == reader.count()
+        got = [(r.id, r.score) for r in reader.similar("weld the seam", k=8,
+                                                       method="lexical")]
+        reader.rebuild_lexical()
+        assert got == [(r.id, r.score) for r in reader.similar("weld the seam", k=8,
+                                                               method="lexical")]

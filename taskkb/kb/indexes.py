@@ -232,12 +232,24 @@ class IndexesMixin:
         import numpy as np
 
         from taskkb.fields import PROFILES
-        from taskkb.lexical import LexicalIndex
+        from taskkb.lexical import LexicalIndex, saved_revision
 
         paths = {p: self._lexical_path(p) for p in PROFILES}
         current: dict[str, LexicalIndex | None] = {}
         for profile, path in paths.items():
             live = None if rebuild else self._lexical.get(profile)
+            if live is not None and path is not None and \
+                    (saved_revision(path) or -1) > live.revision:
+                # Another process (another server, an ingest) saved the index further on
+                # than this one holds it: its files are read (milliseconds: a small delta
+                # beside a mapped main file) rather than the same catch-up made again; what
+                # came after them is caught up below.
+                try:
+                    saved = LexicalIndex.load(path)
+                    if saved.revision > live.revision:
+                        live = saved
+                except ValueError:
+                    pass  # unreadable: the one in memory is caught up instead
             if live is None and not rebuild and path is not None and path.exists():
                 try:
                     live = LexicalIndex.load(path)
