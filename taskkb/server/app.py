@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -129,6 +129,16 @@ class CompareBody(_Body):
 
 
 # -- helpers -----------------------------------------------------------------------------
+
+_JSON = TypeAdapter(dict[str, Any])
+
+
+def json_response(content: dict[str, Any]) -> Response:
+    """``content`` as FastAPI answers a ``dict`` it is given (the same bytes: pydantic's JSON
+    serialiser), without its response validation, which a plain ``def`` endpoint runs in
+    the thread pool: one thread hop less for the hot endpoints."""
+    return Response(_JSON.dump_json(content), media_type="application/json")
+
 
 
 def tree_of(text: str, filename: str | None = None, tree_id: str | None = None) -> Tree:
@@ -317,10 +327,12 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
 
     # -- access --
 
-    def reader(request: Request) -> None:
+    # ``async``: a header comparison, run on the event loop (a plain ``def`` dependency
+    # would cost a hop to the thread pool and back on every request).
+    async def reader(request: Request) -> None:
         access.check_read(request.headers)
 
-    def writer(request: Request) -> None:
+    async def writer(request: Request) -> None:
         access.check_write(request.headers)
 
     Read = Depends(reader)
@@ -363,13 +375,15 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
 
     # -- reads --
 
-    @app.get("/api/health", tags=["service"])
-    def health() -> dict[str, Any]:
+    @app.get("/api/health", tags=["service"], response_class=JSONResponse)
+    def health() -> Response:
         """Liveness and size: open to all (for load balancers), even with --token-reads."""
         kb = served.kb
         with kb.store.snapshot() as r:
-            return {"status": "ok", "tasks": r.count(), "revision": r.revision(),
-                    "process": os.getpid()}
+            revision = r.revision()
+            tasks = cache.get("count", revision, r.count)  # counted once per revision
+        return json_response({"status": "ok", "tasks": tasks, "revision": revision,
+                              "process": os.getpid()})
 
     @app.get("/api/metrics", tags=["service"], dependencies=[Read])
     def get_metrics() -> dict[str, Any]:
@@ -381,17 +395,27 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         return {"requests": metrics.snapshot(), "tasks": tasks, "revision": revision,
                 "db_bytes": _db_bytes(kb), "index_revision": served.index_revisions()}
 
-    @app.post("/api/similar", tags=["search"], dependencies=[Read])
-    def similar(body: SimilarBody) -> dict[str, Any]:
+    @app.post("/api/similar", tags=["search"], dependencies=[Read],
+              response_class=JSONResponse)
+    async def similar(body: SimilarBody) -> Response:
         """The stored tasks most like a text, a stored task or a tree (``taskkb similar``);
         ``results`` are the objects ``taskkb similar --json`` prints, with ``tree_id`` and
         ``source`` added."""
         given = [x is not None for x in (body.text, body.id, body.source)]
         if sum(given) != 1:
             raise TaskKBError("give exactly one query: text, id or source")
-        return _similar(body, None)
+        if body.source is None:
+            # A query by id or text, when the indexes are current, runs here on the event
+            # loop: a few milliseconds of CPU under the GIL either way, without the two
+            # thread switches. A catch-up (or a tree to parse) goes to the thread pool.
+            done, answer = _similar(body, None, inline=True)
+            if done:
+                return json_response(answer)  # type: ignore[arg-type]
+        _, answer = await run_in_threadpool(_similar, body, None)
+        return json_response(answer)  # type: ignore[arg-type]
 
-    def _similar(body: SimilarBody, tree: Tree | None) -> dict[str, Any]:
+    def _similar(body: SimilarBody, tree: Tree | None, inline: bool = False
+                 ) -> tuple[bool, dict[str, Any] | None]:
         query: Tree | int | str
         echo: dict[str, Any]
         if tree is not None:
@@ -417,8 +441,15 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
                     known(kb, query)  # an unknown id is a 404, checked only on failure
                 raise
 
-        results = served.read(run, dense=dense, lexical=lexical)
-        return {"query": echo, "results": _result_rows(served.kb, results, body.explain)}
+        if inline:
+            done, found = served.read_if_current(run, dense=dense, lexical=lexical)
+            if not done:
+                return False, None
+            results: list = found  # type: ignore[assignment]
+        else:
+            results = served.read(run, dense=dense, lexical=lexical)
+        return True, {"query": echo,
+                      "results": _result_rows(served.kb, results, body.explain)}
 
     @app.post("/api/similar/upload", tags=["search"], dependencies=[Read])
     async def similar_upload(request: Request) -> dict[str, Any]:
@@ -440,7 +471,8 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
             raise TaskKBError(_first_error(exc)) from None
 
         def run() -> dict[str, Any]:
-            return _similar(body, tree_of(data, label, body.tree))  # type: ignore[arg-type]
+            _, answer = _similar(body, tree_of(data, label, body.tree))  # type: ignore[arg-type]
+            return answer  # type: ignore[return-value]
 
         return await run_in_threadpool(run)
 

@@ -1,10 +1,14 @@
 """One :class:`~taskkb.kb.KnowledgeBase` shared by every request thread.
 
-The threading model. Endpoints are plain (sync) functions, run by Starlette in its thread
-pool, so a query's numpy, FAISS and database work runs beside the event loop and beside the
-other queries (FAISS and numpy release the GIL while they compute). One knowledge base
-object serves them all: its SQLAlchemy engine is thread-safe (a connection per request from
-its pool) and its indexes are held in memory once.
+The threading model. Most endpoints are plain (sync) functions, run by Starlette in its
+thread pool, so their numpy, FAISS and database work runs beside the event loop and beside
+the other requests (FAISS and numpy release the GIL while they compute). The hot one,
+``similar`` by id or text, runs on the event loop itself when its indexes are current and
+its model is loaded (:meth:`ServedKB.read_if_current`): a few milliseconds of CPU that
+would hold the GIL in a worker thread as well, without the two thread switches; a catch-up
+or a tree to parse still goes to the thread pool. One knowledge base object serves them
+all: its SQLAlchemy engine is thread-safe (a connection per request from its pool) and its
+indexes are held in memory once.
 
 What is not thread-safe is catching an index up: a FAISS index is changed in place. So:
 
@@ -106,6 +110,10 @@ class _PinnedKB(KnowledgeBase):
                 return super().method(name)
         return self._methods[name]
 
+    def loaded(self, names: Iterable[str]) -> bool:
+        """Whether the embedding methods of these names are loaded already."""
+        return all(name in self._methods for name in names)
+
     @property
     def frozen(self) -> bool:
         return getattr(self._local, "frozen", False)
@@ -202,6 +210,24 @@ class ServedKB:
     def _current(self, revision: int, wanted: set[str], lexical: bool) -> bool:
         return (self.revision >= revision and wanted <= set(self.kb.pinned_dense)
                 and (not lexical or bool(self.kb.pinned_lexical)))
+
+    def read_if_current(self, fn: Callable[[KnowledgeBase], _T], *,
+                        dense: Iterable[str] = (), lexical: bool = False
+                        ) -> tuple[bool, _T | None]:
+        """``(True, fn(kb))`` when the pinned indexes already reflect the store's revision
+        (one small query), else ``(False, None)`` without calling ``fn``: then
+        :meth:`read` (in a worker thread) catches up first. For the event loop's thread:
+        it never waits for a catch-up beyond the few milliseconds the FAISS part holds
+        the exclusive lock."""
+        dense = set(dense)
+        if not self.kb.loaded(dense):  # a model's first load takes seconds: not here
+            return False, None
+        wanted = dense | set(self.kb.pinned_dense)
+        if not self._current(self.kb.store.revision(), wanted,
+                             lexical or self._lexical_wanted):
+            return False, None
+        with self._gate.shared(), self.kb.freeze():
+            return True, fn(self.kb)
 
     def read(self, fn: Callable[[KnowledgeBase], _T], *, dense: Iterable[str] = (),
              lexical: bool = False) -> _T:
