@@ -379,15 +379,23 @@ def test_measures_are_in_range_symmetric_and_one_on_the_diagonal(
                         hnp.arrays(np.float64, (s[1], s[2]), elements=finite))))
 def test_matrix_forms_are_the_pairwise_measures(pair: tuple[np.ndarray, np.ndarray]) -> None:
     a, b = pair
-    for matrix, single, low in ((angular_matrix, angular_similarity, -1.0),
-                                (magnitude_matrix, magnitude_similarity, 0.0)):
+    # Eq. (4) is ill-conditioned near parallel vectors (arccos' slope is unbounded at 1):
+    # a matrix product and a single dot sum in different orders, so their cosines differ
+    # by rounding (~1e-16), which Eq. (4) turns into up to ~1e-8. So the cosines are held
+    # to 1e-12 and Eq. (4) to what that allows; Eq. (5) is well-conditioned: 1e-12.
+    c_ab = cosine_matrix(a, b)
+    for i in range(len(a)):
+        for j in range(len(b)):
+            assert c_ab[i, j] == pytest.approx(cosine_matrix(a[i], b[j])[0, 0], abs=1e-12)
+    for matrix, single, low, tol in ((angular_matrix, angular_similarity, -1.0, 1e-7),
+                                     (magnitude_matrix, magnitude_similarity, 0.0, 1e-12)):
         m = matrix(a, b)
         assert m.shape == (len(a), len(b))
         assert np.all(np.isfinite(m)) and np.all(m >= low) and np.all(m <= 1.0)
-        np.testing.assert_allclose(matrix(b, a), m.T, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(matrix(b, a), m.T, rtol=0, atol=tol)
         for i in range(len(a)):
             for j in range(len(b)):
-                assert m[i, j] == pytest.approx(single(a[i], b[j]), abs=1e-12)
+                assert m[i, j] == pytest.approx(single(a[i], b[j]), abs=tol)
         for i, row in enumerate(a):
             if matrix is magnitude_matrix or np.linalg.norm(row) ** 2 > 0:
                 assert matrix(a)[i, i] == pytest.approx(1.0, abs=1e-6)
