@@ -445,7 +445,7 @@ def test_weights_and_idf_are_scikit_learns_after_every_update() -> None:
 def test_small_appends_merge_as_a_rebuild_would(monkeypatch) -> None:
     """A small write of new tasks after the stored ones takes the insertion path; its index
     equals a build of the final set, weight for weight."""
-    from taskkb.lexical import _Segment
+    from taskkb.lexical.segments import _Segment
 
     inserted = []
     plain = _Segment._inserted

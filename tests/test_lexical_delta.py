@@ -160,7 +160,7 @@ def test_random_writes_through_the_delta_equal_a_build(seed: int, tmp_path: Path
 
 def test_the_delta_is_folded_in_when_it_passes_the_fraction(tmp_path: Path,
                                                           monkeypatch) -> None:
-    import taskkb.lexical as lexical
+    import taskkb.lexical.index as lexical
 
     monkeypatch.setattr(lexical, "FOLD_FRACTION", 0.2)
     rng = np.random.default_rng(9)
@@ -280,7 +280,7 @@ def _answers(kb: KnowledgeBase) -> list:
 
 def test_a_catch_up_writes_the_delta_and_answers_as_a_rebuild(tmp_path: Path,
                                                              monkeypatch) -> None:
-    import taskkb.lexical as lexical
+    import taskkb.lexical.index as lexical
 
     monkeypatch.setattr(lexical, "FOLD_FRACTION", 10.0)  # the test corpus is a large delta
     lib = tmp_path / "lib"
@@ -320,7 +320,7 @@ def test_a_catch_up_writes_the_delta_and_answers_as_a_rebuild(tmp_path: Path,
 @pytest.mark.parametrize("vocab", [[], ["a"], ["ab", "élan", "über", "z"], ["x", "", "y"],
                                    ["a\nb", "c"], ["\n"]])
 def test_vocabulary_bytes_are_the_terms_one_after_another(vocab: list[str]) -> None:
-    from taskkb.lexical import _vocab_blob
+    from taskkb.lexical.files import _vocab_blob
 
     blob, offsets = _vocab_blob(vocab)
     terms = [t.encode("utf-8") for t in vocab]
