@@ -210,35 +210,6 @@ def test_map_is_a_deterministic_pca(client: TestClient) -> None:
 # -- errors -------------------------------------------------------------------------------
 
 
-def test_the_fast_similar_path_answers_as_the_endpoint(corpus_db: str,
-                                                       client: TestClient) -> None:
-    """A small JSON ``POST /api/similar`` is answered before FastAPI's routing (the
-    middleware's fast path); with CORS configured there is no fast path, so that app's
-    answers are the endpoint's: the same status, type and bytes, errors included."""
-    bodies = [{"id": 3, "k": 4}, {"id": 5, "method": "word", "measure": "magnitude"},
-              {"id": 3, "method": "lexical", "category": "cooking"},
-              {"id": 3, "explain": True, "k": 2}, {"text": "pour water", "k": 3},
-              {"id": 424242}, {"id": 3, "text": "x"}, {"id": 3, "k": 0}, {"id": 3, "z": 1},
-              {"id": "3"}, {"text": "the and of"}, [1, 2]]
-    app = create_app(ServerConfig(db=corpus_db, cors_origins=("http://elsewhere.example",)))
-    with TestClient(app) as plain:
-        for body in bodies:
-            fast, slow = (c.post("/api/similar", json=body) for c in (client, plain))
-            assert fast.status_code == slow.status_code, body
-            assert fast.content == slow.content, body
-            assert fast.headers["content-type"] == slow.headers["content-type"]
-            assert fast.headers["content-length"] == str(len(fast.content))
-        raw = b'{"id": 3, "k": 2}'
-        for headers in ({"content-type": "text/plain"}, {"content-type": "application/json"}):
-            fast, slow = (c.post("/api/similar", content=raw, headers=headers)
-                          for c in (client, plain))
-            assert (fast.status_code, fast.content) == (slow.status_code, slow.content)
-    app = create_app(ServerConfig(db=corpus_db, token=TOKEN, token_reads=True))
-    with TestClient(app) as c:  # the token is checked on the fast path too
-        assert c.post("/api/similar", json={"id": 3}).status_code == 401
-        assert c.post("/api/similar", json={"id": 3}, headers=AUTH).status_code == 200
-
-
 def test_errors_are_one_json_line_with_the_right_status(client: TestClient) -> None:
     cases = [
         (client.post("/api/similar", json={"text": "a", "id": 1}), 400, "exactly one"),

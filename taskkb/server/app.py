@@ -10,7 +10,6 @@ message; the traceback goes to the server's log only). docs/server.md describes 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
@@ -26,7 +25,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -50,8 +48,6 @@ MAP_POINTS = 5000
 MAX_LIST = 1000
 MAX_K = 1000
 MAX_COMPARE = 64
-FAST_BODY = 65536
-"""The largest ``POST /api/similar`` body the fast path (:class:`_Guard`) reads."""
 DenseName = Literal["word", "sentence", "typed"]
 SearchName = Literal["hybrid", "lexical", "word", "sentence", "typed"]
 MeasureName = Literal["angular", "magnitude"]
@@ -214,78 +210,20 @@ class _Cache:
             return value
 
 
-FastAnswer = Callable[[Headers, bytes], "bytes | None"]
-"""The fast path of ``POST /api/similar``: the JSON answer's bytes, or None to leave the
-request to the application."""
-
-
 class _Guard:
     """Pure ASGI middleware: bounds every request body while it streams (413), and counts
-    each request's route, status and latency for ``/api/metrics``.
+    each request's route, status and latency for ``/api/metrics``."""
 
-    With ``fast``, a small ``POST /api/similar`` JSON body is read here and given to it:
-    when it answers (a valid query by id or text whose indexes are current), that answer
-    is sent without FastAPI's routing, dependencies and body parsing (a few hundred
-    microseconds of CPU a request); anything else (a bad body, a wrong token, an error,
-    a catch-up, a tree) goes on to the application with the body replayed, which answers
-    as it always does."""
-
-    def __init__(self, app: ASGIApp, metrics: Metrics, max_body: int,
-                 fast: FastAnswer | None = None) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, max_body: int) -> None:
         self.app = app
         self.metrics = metrics
         self.max_body = max_body
-        self.fast = fast
-
-    async def _fast(self, scope: Scope, receive: Receive, send: Send
-                    ) -> tuple[bool, list[Message]]:
-        """Try the fast path: (answered, the messages read from ``receive``)."""
-        read: list[Message] = []
-        headers = Headers(scope=scope)
-        media = headers.get("content-type", "").split(";")[0].strip().lower()
-        try:
-            length = int(headers.get("content-length", ""))
-        except ValueError:
-            return False, read
-        if media != "application/json" or not 0 < length <= FAST_BODY:
-            return False, read
-        chunks: list[bytes] = []
-        size = 0
-        while True:
-            message = await receive()
-            read.append(message)
-            if message["type"] != "http.request":
-                return False, read
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > FAST_BODY:
-                return False, read
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        assert self.fast is not None
-        answer = self.fast(headers, b"".join(chunks))
-        if answer is None:
-            return False, read
-        await send({"type": "http.response.start", "status": 200,
-                    "headers": [(b"content-length", str(len(answer)).encode("latin-1")),
-                                (b"content-type", b"application/json")]})
-        await send({"type": "http.response.body", "body": answer})
-        return True, read
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         start = time.perf_counter()
-        if (self.fast is not None and scope.get("method") == "POST"
-                and scope.get("path") == "/api/similar"):
-            answered, read = await self._fast(scope, receive, send)
-            if answered:
-                self.metrics.record("POST /api/similar", time.perf_counter() - start, 200)
-                return
-            if read:
-                receive = _replay(read, receive)
         status = 500
         seen = 0
         limit = self.max_body
@@ -314,18 +252,6 @@ class _Guard:
             if path is not None and path.startswith("/api/"):
                 name = f"{scope.get('method', '')} {path}"
                 self.metrics.record(name, time.perf_counter() - start, status)
-
-
-def _replay(messages: list[Message], receive: Receive) -> Receive:
-    """``receive`` that gives ``messages`` first, then the rest from ``receive``."""
-    pending = list(messages)
-
-    async def replayed() -> Message:
-        if pending:
-            return pending.pop(0)
-        return await receive()
-
-    return replayed
 
 
 # -- the application -----------------------------------------------------------------------
@@ -718,23 +644,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         app.add_middleware(CORSMiddleware, allow_origins=list(config.cors_origins),
                            allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "X-Taskkb-Token", "Content-Type"])
-    def fast_similar(headers: Headers, raw: bytes) -> bytes | None:
-        """``POST /api/similar`` by id or text, as the endpoint answers it, or None (the
-        endpoint then answers: errors, tokens, catch-ups, trees; it reads the body as
-        FastAPI does, ``json.loads`` then the model)."""
-        try:
-            access.check_read(headers)
-            body = SimilarBody.model_validate(json.loads(raw))
-            if body.source is not None or (body.text is None) == (body.id is None):
-                return None
-            done, answer = _similar(body, None, inline=True)
-        except Exception:  # the endpoint answers it again, with its error handlers
-            return None
-        return _JSON.dump_json(answer) if done else None
-
-    # CORS headers come from their middleware, inside this one: then no fast path.
-    app.add_middleware(_Guard, metrics=metrics, max_body=limits.max_total,
-                       fast=None if config.cors_origins else fast_similar)
+    app.add_middleware(_Guard, metrics=metrics, max_body=limits.max_total)
     return app
 
 
