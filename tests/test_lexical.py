@@ -524,6 +524,38 @@ def test_top_breaks_ties_at_the_cut_by_id() -> None:
     assert scores.tolist() == [0.9, 0.9, 0.5, 0.5, 0.5]
 
 
+@pytest.mark.parametrize("seed", range(40))
+def test_top_is_a_full_sort_of_the_positive_scores(seed: int) -> None:
+    """``top`` selects among the rows above a threshold when it can (``_best_rows``): the
+    same answers as sorting every allowed, positive row by (score desc, id asc), on score
+    vectors with ties, zeros, a few large scores or a long flat tail."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 3000))
+    index = LexicalIndex.build([(int(i), {"t": 1.0}) for i in
+                                np.sort(rng.choice(10 * n, n, replace=False))])
+    shape = seed % 4
+    if shape == 0:  # few distinct values: ties everywhere
+        s = rng.integers(0, 4, n) / 4.0
+    elif shape == 1:  # a handful of high scores over a low tail
+        s = rng.random(n) * 1e-3
+        s[rng.choice(n, min(n, 3), replace=False)] = 0.9
+    elif shape == 2:  # mostly zero
+        s = np.where(rng.random(n) < 0.02, rng.random(n), 0.0)
+    else:
+        s = rng.random(n)
+    exclude = rng.choice(index.ids, min(n, 3), replace=False).tolist()
+    allow = rng.choice(index.ids, max(1, n // 3), replace=False) if seed % 3 == 0 else None
+    for k in (1, 7, 100):
+        ok = (s > 0) & ~np.isin(index.ids, exclude)
+        if allow is not None:
+            ok &= np.isin(index.ids, allow)
+        rows = np.flatnonzero(ok)
+        rows = rows[np.lexsort((index.ids[rows], -s[rows]))][:k]
+        ids, scores = index.top(s, k, exclude=exclude, allow=allow)
+        assert ids.tolist() == index.ids[rows].tolist()
+        assert scores.tolist() == s[rows].tolist()
+
+
 @pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary"])
 def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
     """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)
