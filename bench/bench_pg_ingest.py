@@ -212,6 +212,9 @@ def main() -> None:
                         help="time only the store's write, path by path (see above)")
     parser.add_argument("--pg", default=os.environ.get("TASKKB_TEST_PG_URL"),
                         help="PostgreSQL URL (default: $TASKKB_TEST_PG_URL)")
+    parser.add_argument("--pg-jobs", type=int, default=None,
+                        help="worker processes of the PostgreSQL ingests (default: the "
+                             "default, as SQLite's)")
     args = parser.parse_args()
     if not args.pg:
         sys.exit("no PostgreSQL: give --pg or start one with .ci/postgres.sh")
@@ -249,7 +252,8 @@ def main() -> None:
                     started = time.perf_counter()
                     cpu0, kids0, srv0 = time.process_time(), children_cpu(), server_cpu(
                         postmaster if kind == "postgresql" else None)
-                    report = kb.ingest(files)
+                    report = kb.ingest(files, jobs=args.pg_jobs
+                                       if kind == "postgresql" else None)
                     seconds = time.perf_counter() - started
                     cpu = (time.process_time() - cpu0, children_cpu() - kids0,
                            server_cpu(postmaster if kind == "postgresql" else None) - srv0)

@@ -374,7 +374,8 @@ def stop_server(proc: subprocess.Popen) -> None:
 
 def reads(url: str, pid: int, args: argparse.Namespace, ids: list[int], methods: list[str],
           label: str = "") -> None:
-    """Phase 1: health, then similar by id per method (8 clients), then one client."""
+    """Phase 1: health, then similar by id per method (8 clients), then per method with one
+    client."""
     tag = f"{label}: " if label else ""
     read_clients(url, args.clients, ids, "hybrid", total=200, path="/api/health")
     print(read_clients(url, args.clients, ids, "hybrid", total=args.requests,
@@ -387,10 +388,9 @@ def reads(url: str, pid: int, args: argparse.Namespace, ids: list[int], methods:
               flush=True)
         for e in phase.errors[:3]:
             print(f"  error: {e}")
-    single = read_clients(url, 1, ids, args.mixed_method, total=min(500, args.requests),
-                          server=pid)
-    print(single.row(f"{tag}POST /api/similar by id, {args.mixed_method}, 1 client"),
-          flush=True)
+    for method in methods:
+        single = read_clients(url, 1, ids, method, total=min(500, args.requests), server=pid)
+        print(single.row(f"{tag}POST /api/similar by id, {method}, 1 client"), flush=True)
 
 
 def variants(args: argparse.Namespace, methods: list[str]) -> None:
