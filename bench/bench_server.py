@@ -31,6 +31,12 @@ the same query to each), ``--rounds`` times:
 imports (``PYTHONPATH``), to compare two versions of the server in one run. Without
 ``--variant``, one ``taskkb serve`` as a user starts it.
 
+``--wrk SECONDS``: phase 1's by-id reads once more with ``wrk`` (a C load generator, Debian's
+package; skipped when it is not on ``PATH``), 1 and ``--clients`` connections (on up to 2
+threads), for that long per method, ids drawn from 1 to the largest stored id
+(``bench/similar_by_id.lua``; an id that is not stored counts as failed): what the server
+does when the clients' Python does not share the 2 cores with it.
+
 The knowledge base is changed by phase 3 (it grows by the ingested trees): run it on a copy.
 Prints markdown tables, the machine's speed (``bench/machine_speed.py``) before and after,
 and the load average.
@@ -393,6 +399,41 @@ def reads(url: str, pid: int, args: argparse.Namespace, ids: list[int], methods:
         print(single.row(f"{tag}POST /api/similar by id, {method}, 1 client"), flush=True)
 
 
+def wrk_phase(url: str, pid: int, clients: int, method: str, seconds: float,
+              max_id: int) -> str | None:
+    """By-id reads from ``wrk`` (see the module doc): a table row, or None without wrk."""
+    import re
+    import shutil
+
+    exe = shutil.which("wrk")
+    if exe is None:
+        return None
+    script = Path(__file__).with_name("similar_by_id.lua")
+    cpu0 = server_cpu(pid)
+    out = subprocess.run([exe, "-t", str(min(2, clients)), "-c", str(clients),
+                          "-d", f"{seconds:g}s", "--latency", "-s", str(script), url,
+                          "--", str(max_id), method],
+                         capture_output=True, text=True, check=True).stdout
+    cpu = server_cpu(pid) - cpu0
+
+    def ms(label: str) -> float:
+        m = re.search(rf"^\s*{label}%\s+([\d.]+)(us|ms|s)\b", out, re.MULTILINE)
+        if m is None:
+            return float("nan")
+        return float(m.group(1)) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[m.group(2)]
+
+    done = int(re.search(r"(\d+) requests in", out).group(1))  # type: ignore[union-attr]
+    bad = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    errors = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), "
+                       r"timeout (\d+)", out)
+    failed = (int(bad.group(1)) if bad else 0) + (
+        sum(int(g) for g in errors.groups()) if errors else 0)
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    per = f"{cpu / done * 1000:.2f}" if done else "-"
+    return (f"| POST /api/similar by id, {method}, {clients} connections (wrk) | {done} | "
+            f"{ms('50'):.2f} | {ms('99'):.2f} | {rate:.0f} | {failed} | {per} |")
+
+
 def variants(args: argparse.Namespace, methods: list[str]) -> None:
     """Phase 1 against every ``--variant`` at once, requests alternated between them, for
     ``--rounds`` rounds (req/s there is each server's share of the run)."""
@@ -438,6 +479,8 @@ def main() -> int:
                     metavar="NAME[:http=..,loop=..,src=DIR]",
                     help="phase 1 only, once per variant and round (see the module doc)")
     ap.add_argument("--rounds", type=int, default=2, help="with --variant: A B A B ...")
+    ap.add_argument("--wrk", type=float, default=0.0, metavar="SECONDS",
+                    help="by-id reads from wrk too, this long per method and client count")
     args = ap.parse_args()
     methods = args.methods.split(",")
 
@@ -454,6 +497,14 @@ def main() -> int:
         ids = stored_ids(url)
         print(HEADER)
         reads(url, proc.pid, args, ids, methods)
+        if args.wrk > 0:
+            for method in methods:
+                for clients in sorted({1, args.clients}):
+                    row = wrk_phase(url, proc.pid, clients, method, args.wrk, max(ids))
+                    if row is None:
+                        print("(wrk is not on PATH: its phase skipped)")
+                        break
+                    print(row, flush=True)
         if args.in_process:
             # The server idles meanwhile; this process measures the library alone.
             for row in in_process(args.db, ids, methods, args.in_process):
