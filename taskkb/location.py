@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from urllib.parse import unquote
 
 DB_ENV = "TASKKB_DB"
 """Environment variable naming the database (a path or a SQLAlchemy URL)."""
@@ -35,6 +36,7 @@ def sqlite_file(db: str | os.PathLike[str] | None) -> Path | None:
         rest = value[len("sqlite:///"):]
         if not rest or rest.startswith(":memory:") or "?" in rest:
             return None
+        rest = unquote(rest)  # as SQLAlchemy reads the URL's database part
         return Path("/" + rest.lstrip("/")) if value.startswith("sqlite:////") else Path(rest)
     if "://" in value:
         return None

@@ -556,6 +556,14 @@ def test_top_is_a_full_sort_of_the_positive_scores(seed: int) -> None:
         assert scores.tolist() == s[rows].tolist()
 
 
+def test_top_of_an_infinite_score_ends() -> None:
+    index = LexicalIndex.build([(i, {"t": 1.0}) for i in range(1, 101)])
+    s = np.zeros(len(index))
+    s[[0, 5]] = [np.inf, 1.0]
+    ids, _ = index.top(s, 2)
+    assert ids.tolist() == [1, 6]
+
+
 @pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary"])
 def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
     """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)

@@ -68,3 +68,25 @@ def test_hybrid_steps_aside_when_the_lexical_index_is_behind(db: Path) -> None:
         kb.sync_index("word", save=True)  # the word index catches up, the lexical not
     assert similar_by_id(str(db), 1, 5, method="hybrid") is None
     assert similar_by_id(str(db), 1, 5, method="word") is not None
+
+
+@pytest.mark.parametrize("name", ["exp#2", "run?2", "100%25", "a b"])
+def test_a_path_with_url_characters_is_the_file_used(tmp_path: Path, name: str) -> None:
+    """A directory whose name holds '#', '?' or '%' is part of the path: the store writes
+    its file there, and the read-only fast path reads it without creating another."""
+    folder = tmp_path / name
+    folder.mkdir()
+    db = folder / "kb.sqlite"
+    with KnowledgeBase(db) as kb:
+        kb.ingest([str(ROOT / "corpus" / "train")])
+        full = kb.similar(1, 5, method="word")
+    assert db.is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]  # nothing beside it
+    fast = similar_by_id(str(db), 1, 5, method="word")
+    assert fast is not None
+    assert [r.id for r in fast] == [r.id for r in full]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]
+    assert store.resolve_url(str(db)).startswith("sqlite:////")
+    from taskkb.location import sqlite_file
+
+    assert sqlite_file(store.resolve_url(str(db))) == db.resolve()

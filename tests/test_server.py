@@ -683,3 +683,68 @@ def test_concurrent_reads_during_writes_all_succeed(writable: tuple[TestClient, 
     hits = c.post("/api/similar", json={"text": "grasp part", "k": 50,
                                         "method": "lexical"}).json()["results"]
     assert {h["id"] for h in hits} == {t["id"] for t in listed["tasks"]}
+
+
+# -- what runs on the event loop ------------------------------------------------------------
+
+
+def test_only_small_plain_queries_run_on_the_event_loop() -> None:
+    from taskkb.server.app import INLINE_MAX_K, SimilarBody, runs_inline
+
+    assert runs_inline(SimilarBody(id=1))
+    assert runs_inline(SimilarBody(text="pick up the cup", method="word", k=INLINE_MAX_K))
+    assert not runs_inline(SimilarBody(id=1, k=INLINE_MAX_K + 1))
+    assert not runs_inline(SimilarBody(id=1, explain=True))
+    assert not runs_inline(SimilarBody(text="pick up the cup", method="sentence"))
+    assert not runs_inline(SimilarBody(id=1, method="hybrid", dense="sentence"))
+
+
+def test_the_event_loop_never_waits_behind_a_waiting_writer(corpus_db: str) -> None:
+    """A catch-up waiting for the index lock waits for every slow read in the thread pool;
+    ``read_if_current`` (the event loop's) steps aside then instead of waiting too."""
+    from taskkb.server.served import RWLock, ServedKB
+
+    gate = RWLock()
+    with gate.try_shared() as got:
+        assert got
+    slow_read, writer_waits, writer_done = threading.Event(), threading.Event(), threading.Event()
+
+    def reader() -> None:
+        with gate.shared():
+            slow_read.set()
+            writer_waits.wait(10)
+            time.sleep(0.2)  # the slow read goes on while the writer waits
+
+    def writer() -> None:
+        slow_read.wait(10)
+        writer_waits.set()
+        with gate.exclusive():
+            pass
+        writer_done.set()
+
+    threads = [threading.Thread(target=reader), threading.Thread(target=writer)]
+    for t in threads:
+        t.start()
+    writer_waits.wait(10)
+    time.sleep(0.05)
+    with gate.try_shared() as got:
+        assert not got and not writer_done.is_set()
+    for t in threads:
+        t.join(10)
+    with gate.try_shared() as got:
+        assert got
+
+    served = ServedKB(corpus_db)
+    try:
+        served.warm_up(("word",), lexical=False)
+        calls: list[int] = []
+        assert served.read_if_current(lambda kb: calls.append(1) or 1, dense=["word"]) == (True, 1)
+        served._gate._waiting += 1  # a writer waiting for the lock
+        try:
+            assert served.read_if_current(lambda kb: calls.append(2), dense=["word"]) == \
+                (False, None)
+        finally:
+            served._gate._waiting -= 1
+        assert calls == [1]
+    finally:
+        served.close()

@@ -527,8 +527,8 @@ def _best_rows(s: np.ndarray, k: int) -> np.ndarray:
     """The rows with a positive score of at least the k-th best (every positive one when
     there are fewer), ascending: the k-th best is selected among the rows above a threshold
     (half the best score, then lower) once k of them are, rather than among every row."""
-    if k > 0 and len(s) > 8 * k:
-        best = float(s.max())
+    best = float(s.max()) if k > 0 and len(s) > 8 * k else 0.0
+    if 0 < best < np.inf:
         t = best / 2
         while t > 0 and t >= best / 1024:
             rows = np.flatnonzero(s >= t)

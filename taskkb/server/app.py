@@ -141,6 +141,18 @@ def json_response(content: dict[str, Any]) -> Response:
 
 
 
+INLINE_MAX_K = 50
+"""The most answers a ``similar`` query may ask for and still run on the event loop."""
+
+
+def runs_inline(body: SimilarBody) -> bool:
+    """Whether a ``similar`` query by id or text is cheap enough for the event loop (which
+    answers nothing else meanwhile): no explanation, at most :data:`INLINE_MAX_K` answers,
+    and word-vector models only (the sentence encoder takes far longer on a text)."""
+    dense, _ = needs(body.method, body.dense, explain=body.explain)
+    return not body.explain and body.k <= INLINE_MAX_K and dense <= {"word", "typed"}
+
+
 def tree_of(text: str, filename: str | None = None, tree_id: str | None = None) -> Tree:
     """One tree of a text, as :func:`taskkb.api.pick_tree` picks it from a file (the named
     tree, else the main one, else the first). Read with the CLI's safe readers; without a
@@ -404,10 +416,11 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         given = [x is not None for x in (body.text, body.id, body.source)]
         if sum(given) != 1:
             raise TaskKBError("give exactly one query: text, id or source")
-        if body.source is None:
-            # A query by id or text, when the indexes are current, runs here on the event
-            # loop: a few milliseconds of CPU under the GIL either way, without the two
-            # thread switches. A catch-up (or a tree to parse) goes to the thread pool.
+        if body.source is None and runs_inline(body):
+            # A small query by id or text, when the indexes are current, runs here on the
+            # event loop: a few milliseconds of CPU under the GIL either way, without the
+            # two thread switches. A catch-up, a tree to parse or a costly query (see
+            # runs_inline) goes to the thread pool.
             done, answer = _similar(body, None, inline=True)
             if done:
                 return json_response(answer)  # type: ignore[arg-type]

@@ -75,6 +75,24 @@ class RWLock:
                     self._cond.notify_all()
 
     @contextmanager
+    def try_shared(self) -> Iterator[bool]:
+        """:meth:`shared` if it can be had at once (no writer holding it or waiting for
+        it): yields True, held; else yields False at once, not held (for the event loop,
+        which must not wait behind a writer that waits for slow readers)."""
+        with self._cond:
+            got = not (self._writer or self._waiting)
+            if got:
+                self._readers += 1
+        try:
+            yield got
+        finally:
+            if got:
+                with self._cond:
+                    self._readers -= 1
+                    if self._readers == 0:
+                        self._cond.notify_all()
+
+    @contextmanager
     def exclusive(self) -> Iterator[None]:
         """Hold the lock alone."""
         with self._cond:
@@ -216,10 +234,10 @@ class ServedKB:
                         dense: Iterable[str] = (), lexical: bool = False
                         ) -> tuple[bool, _T | None]:
         """``(True, fn(kb))`` when the pinned indexes already reflect the store's revision
-        (one small query), else ``(False, None)`` without calling ``fn``: then
-        :meth:`read` (in a worker thread) catches up first. For the event loop's thread:
-        it never waits for a catch-up beyond the few milliseconds the FAISS part holds
-        the exclusive lock."""
+        (one small query) and the index lock can be had at once, else ``(False, None)``
+        without calling ``fn``: then :meth:`read` (in a worker thread) catches up or
+        waits. For the event loop's thread: it never waits for the lock (a catch-up
+        waiting for it waits for every slow read in the thread pool)."""
         dense = set(dense)
         if not self.kb.loaded(dense):  # a model's first load takes seconds: not here
             return False, None
@@ -227,8 +245,11 @@ class ServedKB:
         if not self._current(self.kb.store.revision(), wanted,
                              lexical or self._lexical_wanted):
             return False, None
-        with self._gate.shared(), self.kb.freeze():
-            return True, fn(self.kb)
+        with self._gate.try_shared() as got:
+            if not got:
+                return False, None
+            with self.kb.freeze():
+                return True, fn(self.kb)
 
     def read(self, fn: Callable[[KnowledgeBase], _T], *, dense: Iterable[str] = (),
              lexical: bool = False) -> _T:

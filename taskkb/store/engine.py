@@ -35,7 +35,7 @@ def resolve_url(db: str | os.PathLike[str] | None = None) -> str:
     if not value.strip():
         value = os.environ.get(DB_ENV, "")
     if not value.strip():
-        return f"sqlite:///{default_db_path()}"
+        return sqlite_url(default_db_path())
     value = value.strip()
     if "://" in value:
         try:
@@ -43,7 +43,14 @@ def resolve_url(db: str | os.PathLike[str] | None = None) -> str:
         except sa.exc.ArgumentError:
             raise TaskKBError(f"not a database URL: {value!r}") from None
         return value
-    return f"sqlite:///{Path(value).expanduser().resolve()}"
+    return sqlite_url(Path(value).expanduser().resolve())
+
+
+def sqlite_url(path: Path) -> str:
+    """``sqlite:///<path>`` with the path quoted where a URL needs it (a '?', '#' or '%' in a
+    directory name is part of the path, not a query or an escape)."""
+    return sa.engine.URL.create("sqlite", database=str(path)).render_as_string(
+        hide_password=False)
 
 
 def display_url(url: str) -> str:

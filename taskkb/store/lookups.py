@@ -100,7 +100,10 @@ class Lookups:
         (close the connection when done). Raises ``sqlite3.Error``."""
         import sqlite3
 
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=timeout)
+        # A URI with the path percent-quoted: a '#', '?' or '%' in it would otherwise end
+        # the path there (and SQLite open another file, read-write).
+        uri = Path(path).absolute().as_uri() + "?mode=ro"
+        con = sqlite3.connect(uri, uri=True, timeout=timeout)
 
         def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
             return con.execute(sql, dict(params)).fetchall()
