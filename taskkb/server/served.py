@@ -3,10 +3,11 @@
 The threading model. Most endpoints are plain (sync) functions, run by Starlette in its
 thread pool, so their numpy, FAISS and database work runs beside the event loop and beside
 the other requests (FAISS and numpy release the GIL while they compute). The hot one,
-``similar`` by id or text, runs on the event loop itself when its indexes are current and
-its model is loaded (:meth:`ServedKB.read_if_current`): a few milliseconds of CPU that
-would hold the GIL in a worker thread as well, without the thread switches; a catch-up or
-a tree to parse still goes to the thread pool. With ``--workers N`` each process has its
+``similar`` by id or text, runs on the event loop itself when it is small
+(``app.runs_inline``), its indexes are current, its model is loaded and the index lock is
+free (:meth:`ServedKB.read_if_current`): a few milliseconds of CPU that would hold the GIL
+in a worker thread as well, without the thread switches; a catch-up, a tree to parse or a
+costly query still goes to the thread pool. With ``--workers N`` each process has its
 own event loop, so N such queries run at once. One knowledge base object serves them all:
 its SQLAlchemy engine is thread-safe (a connection per request from its pool) and its
 indexes are held in memory once.
