@@ -97,3 +97,32 @@ def test_is_empty(db_url: str) -> None:
     assert not kb.store.is_empty() and kb.store.count() > 0
     kb.remove_many(kb.store.task_ids())
     assert kb.store.is_empty()
+
+
+def test_light_form_reads_one_snapshot(tmp_path: Path) -> None:
+    """A commit by another connection between two lookups is not seen by the second: the
+    light form's lookups share one read transaction, as a query's reads must."""
+    import sqlite3
+
+    path = tmp_path / "kb.sqlite"
+    with KnowledgeBase(path) as kb:
+        kb.ingest([str(ROOT / "corpus" / "train")])
+        ids = kb.store.task_ids()[:3]
+    light, con = Lookups.open_sqlite(path)
+    try:
+        before = light.summaries(ids)
+        revision = light.revision()
+        other = sqlite3.connect(path)
+        with other:
+            other.execute("UPDATE tasks SET category = 'changed' WHERE id = ?", (ids[0],))
+            other.execute("UPDATE meta SET revision = revision + 1 WHERE id = 1")
+        other.close()
+        assert light.summaries(ids) == before
+        assert light.revision() == revision
+    finally:
+        con.close()
+    fresh, con = Lookups.open_sqlite(path)
+    try:
+        assert fresh.summaries(ids)[ids[0]].category == "changed"
+    finally:
+        con.close()

@@ -104,6 +104,9 @@ class Lookups:
         # the path there (and SQLite open another file, read-write).
         uri = Path(path).absolute().as_uri() + "?mode=ro"
         con = sqlite3.connect(uri, uri=True, timeout=timeout)
+        # One read transaction for every lookup: what a query reads comes from one
+        # snapshot, as the full form's (else a commit between two lookups would mix two).
+        con.execute("BEGIN")
 
         def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
             return con.execute(sql, dict(params)).fetchall()
