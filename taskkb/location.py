@@ -7,6 +7,7 @@ Kept apart from :mod:`taskkb.store` so that the fast read-only query path
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from urllib.parse import unquote
 
@@ -14,11 +15,28 @@ DB_ENV = "TASKKB_DB"
 """Environment variable naming the database (a path or a SQLAlchemy URL)."""
 
 
-def default_db_path() -> Path:
-    """``platformdirs.user_data_dir("taskkb")/taskkb.sqlite``."""
+_XDG = {"cache": ("XDG_CACHE_HOME", "~/.cache"), "data": ("XDG_DATA_HOME", "~/.local/share")}
+
+
+def user_dir(kind: str) -> Path:
+    """``platformdirs.user_cache_dir("taskkb")`` (``kind`` "cache") or ``user_data_dir``
+    ("data"). On Linux computed here by the same XDG rules, to spare a short command the
+    import of platformdirs (20-30 ms); elsewhere (and on Android) platformdirs itself."""
+    if sys.platform.startswith("linux") and "ANDROID_DATA" not in os.environ:
+        var, default = _XDG[kind]
+        base = os.environ.get(var, "")
+        if not base.strip():
+            base = os.path.expanduser(default)
+        return Path(base) / "taskkb"
     import platformdirs
 
-    return Path(platformdirs.user_data_dir("taskkb")) / "taskkb.sqlite"
+    where = platformdirs.user_cache_dir if kind == "cache" else platformdirs.user_data_dir
+    return Path(where("taskkb"))
+
+
+def default_db_path() -> Path:
+    """``platformdirs.user_data_dir("taskkb")/taskkb.sqlite``."""
+    return user_dir("data") / "taskkb.sqlite"
 
 
 def db_spec(db: str | os.PathLike[str] | None) -> str:

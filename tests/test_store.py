@@ -771,3 +771,24 @@ def test_light_reads_agree_with_the_full_rows(store: Store) -> None:
     assert [s.id for s in summaries] == [ids[4], ids[0]]  # asked order, unknown left out
     assert [(s.tree_id, s.tags) for s in summaries] == [
         (t.tree_id, t.tags) for t in store.get_tasks([ids[4], ids[0]])]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the XDG rules are Linux's")
+@pytest.mark.parametrize("xdg", [None, "", "   ", "/srv/xdg-here"])
+def test_user_dirs_are_platformdirs_own(monkeypatch: pytest.MonkeyPatch, xdg: str | None
+                                         ) -> None:
+    """``location.user_dir`` computes on Linux what platformdirs gives (without its
+    import), for the cache and the data directory, with the XDG variables unset, blank or
+    set."""
+    import platformdirs
+
+    from taskkb.location import user_dir
+
+    for var in ("XDG_CACHE_HOME", "XDG_DATA_HOME"):
+        if xdg is None:
+            monkeypatch.delenv(var, raising=False)
+        else:
+            monkeypatch.setenv(var, xdg)
+    monkeypatch.delenv("ANDROID_DATA", raising=False)
+    assert user_dir("cache") == Path(platformdirs.user_cache_dir("taskkb"))
+    assert user_dir("data") == Path(platformdirs.user_data_dir("taskkb"))

@@ -72,9 +72,9 @@ def cache_dir() -> Path:
     override = os.environ.get(CACHE_ENV)
     if override:
         return Path(override).expanduser()
-    import platformdirs
+    from taskkb.location import user_dir
 
-    return Path(platformdirs.user_cache_dir("taskkb"))
+    return user_dir("cache")
 
 
 def _read_cache(path: Path) -> dict[str, dict[str, Any]]:

@@ -56,10 +56,10 @@ class IndexesMixin:
             return index_dir_of(Path(url.database))
         if url.get_backend_name() == "sqlite":
             return None
-        import platformdirs
+        from taskkb.location import user_dir
 
         digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
-        return Path(platformdirs.user_cache_dir("taskkb")) / "indexes" / digest
+        return user_dir("cache") / "indexes" / digest
 
     def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
         from taskkb.location import index_file
