@@ -140,7 +140,6 @@ def json_response(content: dict[str, Any]) -> Response:
     return Response(_JSON.dump_json(content), media_type="application/json")
 
 
-
 INLINE_MAX_K = 50
 """The most answers a ``similar`` query may ask for and still run on the event loop."""
 
