@@ -385,12 +385,10 @@ class LexicalIndex:
         """:meth:`search` over scores already computed (``scores(q)``)."""
         ids = self.ids
         banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
-        if len(banned) and len(ids):  # the ids are sorted: a search each, not a scan
-            at = np.minimum(np.searchsorted(ids, banned), len(ids) - 1)
-            at = at[ids[at] == banned]
-            if len(at):
-                s = s.copy()
-                s[at] = 0.0
+        held = _held(ids, banned)  # the ids are sorted: a search each, not a scan
+        if held.any():
+            s = s.copy()
+            s[np.searchsorted(ids, banned[held])] = 0.0
         if allow is not None:
             s = np.where(np.isin(ids, allow), s, 0.0)
         rows = _best_rows(s, k)
@@ -527,16 +525,17 @@ def _best_rows(s: np.ndarray, k: int) -> np.ndarray:
     """The rows with a positive score of at least the k-th best (every positive one when
     there are fewer), ascending: the k-th best is selected among the rows above a threshold
     (half the best score, then lower) once k of them are, rather than among every row."""
+    rows = None
     best = float(s.max()) if k > 0 and len(s) > 8 * k else 0.0
     if 0 < best < np.inf:
         t = best / 2
-        while t > 0 and t >= best / 1024:
-            rows = np.flatnonzero(s >= t)
-            if len(rows) >= k:  # the k-th best is at least t: every answer is here
-                kth = -np.partition(-s[rows], k - 1)[k - 1]
-                return rows[s[rows] >= kth]
+        while rows is None and t >= best / 1024:
+            above = np.flatnonzero(s >= t)
+            if len(above) >= k:  # the k-th best is at least t: every answer is here
+                rows = above
             t /= 4
-    rows = np.flatnonzero(s > 0)
+    if rows is None:
+        rows = np.flatnonzero(s > 0)
     if len(rows) > k:
         # Every row that scores at least the k-th best, so that ties at the cut are
         # broken by id like the others.
