@@ -41,10 +41,7 @@ from typing import Any
 from taskkb.formats.markup import scanned
 from taskkb.text import STOP_WORDS, split_identifier
 from taskkb.tree import Kind, Node, Tree
-
-FIELDS_VERSION = 2
-"""Bumped whenever what a field holds or weighs changes: an index of another version is
-rebuilt."""
+from taskkb.versions import FIELDS_VERSION as FIELDS_VERSION  # re-exported: its owner
 
 PROFILES: Mapping[str, Mapping[str, int]] = {
     # Descriptions name what a tree does: its IDs count most.

@@ -105,9 +105,9 @@ def _hybrid(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     """``similar(task_id, method="hybrid")`` from the saved lexical (tree profile) and word
     indexes, when both reflect the store's revision."""
     from taskkb import hybrid
-    from taskkb.fields import FIELDS_VERSION, stored_terms
     from taskkb.lexical import LexicalIndex
     from taskkb.ranking import RERANK_POOL, fused_results, order_fused
+    from taskkb.versions import FIELDS_VERSION
 
     file = lexical_file(index_dir_of(path), "tree", FIELDS_VERSION)
     if not file.exists():
@@ -115,11 +115,9 @@ def _hybrid(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     lexical = LexicalIndex.load(file)
     if lexical.revision != revision:  # its count was checked when it was caught up
         return None
-    row = lookups.terms_row(task_id)
-    if row is None:
-        return None
-    q = lexical.query(stored_terms(row.tree_id, row.canonical_json, row.source_xml,
-                                   row.is_main, "tree"))
+    q = lexical.task_query(task_id)
+    if q is None:
+        return None  # not indexed (or its row does not check out): the full path
     pool = k * RERANK_POOL if measure == "magnitude" else k
     fused = hybrid.fuse(lexical, q, index, vector, pool, hybrid.ALPHA_TREE,
                         exclude=(task_id,), pool=max(hybrid.POOL, pool))

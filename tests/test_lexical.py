@@ -564,32 +564,98 @@ def test_top_of_an_infinite_score_ends() -> None:
     assert ids.tolist() == [1, 6]
 
 
-@pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary"])
-def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
-    """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)
-    rather than answer from it or crash on it."""
+def _main_file_layout(raw: bytes) -> tuple[int, dict[str, int]]:
+    """Where a main file's vocabulary and each of its arrays start."""
     import json as _json
 
-    index = LexicalIndex.build(random_docs(60, 30))
-    path = tmp_path / "x.idx"
-    index.save(path)
-    raw = bytearray(path.read_bytes())
     head_len = int(np.frombuffer(raw[17:25], dtype="<i8")[0])
     head = _json.loads(bytes(raw[25 : 25 + head_len]))
     at = 25 + head_len
     vocab_at, at = at, at + head["vocab_bytes"]
     offsets = {}
-    for name, dtype, n in zip(("ids", "indptr", "rows", "counts", "tf", "norm", "offsets"),
-                              ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8"),
+    for name, dtype, n in zip(("ids", "indptr", "rows", "counts", "tf", "norm", "offsets",
+                               "starts", "positions", "positions64"),
+                              ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8", "<i8", "<i4",
+                               "<i8"),
                               head["lengths"], strict=True):
         offsets[name] = at
         at += np.dtype(dtype).itemsize * n
+    return vocab_at, offsets
+
+
+@pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary", "starts"])
+def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
+    """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)
+    rather than answer from it or crash on it."""
+    index = LexicalIndex.build(random_docs(60, 30))
+    path = tmp_path / "x.idx"
+    index.save(path)
+    raw = bytearray(path.read_bytes())
+    vocab_at, offsets = _main_file_layout(raw)
     if damage == "row":
         raw[offsets["rows"] : offsets["rows"] + 4] = np.array([10**6], "<i4").tobytes()
     elif damage == "indptr":
         raw[offsets["indptr"] + 8 : offsets["indptr"] + 16] = np.array([10**6], "<i8").tobytes()
+    elif damage == "starts":
+        raw[offsets["starts"] + 8 : offsets["starts"] + 16] = np.array([10**6], "<i8").tobytes()
     else:
         raw[vocab_at] = 0xFF
     path.write_bytes(bytes(raw))
     with pytest.raises(ValueError):
         LexicalIndex.load(path)
+
+
+@pytest.mark.parametrize("wrong", [10**6, -1, "another row's"])
+def test_a_damaged_row_position_gives_no_task_query(tmp_path: Path, wrong: object) -> None:
+    """A posting position of a row that is out of range, or another row's, is not read as
+    the task's terms (the caller analyses the task's stored tree instead)."""
+    docs = random_docs(60, 30)
+    index = LexicalIndex.build(docs)
+    path = tmp_path / "x.idx"
+    index.save(path)
+    raw = bytearray(path.read_bytes())
+    _, offsets = _main_file_layout(raw)
+    positions = np.frombuffer(bytes(raw[offsets["positions"]:offsets["positions"]
+                                        + 4 * index.postings]), "<i4")
+    starts = np.frombuffer(bytes(raw[offsets["starts"]:offsets["starts"]
+                                     + 8 * (len(index) + 1)]), "<i8")
+    # A position of row 1 put where row 0's first one is.
+    value = int(positions[starts[1]]) if wrong == "another row's" else wrong
+    at = offsets["positions"] + 4 * int(starts[0])
+    raw[at : at + 4] = np.array([value], "<i4").tobytes()
+    path.write_bytes(bytes(raw))
+    loaded = LexicalIndex.load(path)
+    first, second = (int(i) for i in loaded.ids[:2])
+    assert loaded.task_query(first) is None
+    undamaged = loaded.task_query(second)
+    expected = loaded.query(dict(docs)[second])
+    assert undamaged is not None
+    assert undamaged.columns.tolist() == expected.columns.tolist()
+    assert undamaged.weights.tolist() == expected.weights.tolist()
+
+
+def test_dense_columns_score_bit_for_bit_as_the_scatter() -> None:
+    """After its first query a segment keeps its frequent terms' columns dense; the scores
+    are the same floats as the scatter's, and the one-shot first query builds nothing."""
+    from taskkb.lexical import segments
+
+    rng = np.random.default_rng(7)
+    terms = [f"w{i}" for i in range(40)]
+    # Zipf-like: the first terms are in most rows, the last in few.
+    docs = [(i, {t: float(rng.integers(1, 5)) for j, t in enumerate(terms)
+                 if rng.random() < 1 / (1 + j)}) for i in range(1, 400)]
+    docs = [(i, d or {"w0": 1.0}) for i, d in docs]
+    index = LexicalIndex.build(docs)
+    sparse = LexicalIndex.build(docs)
+    sparse.main._dense = {}
+    queries = [index.query(dict(docs[j][1])) for j in range(0, 399, 7)]
+    first = index.scores(queries[0])
+    assert index.main._dense is None  # a single query: nothing built
+    assert np.array_equal(first, sparse.scores(queries[0]))
+    for q in queries:
+        assert np.array_equal(index.scores(q), sparse.scores(q))
+    dense = index.main._dense
+    assert dense  # the frequent terms, and only those
+    df = np.diff(index.main.indptr)
+    assert all(df[c] * segments.DENSE_SHARE >= len(index) for c in dense)
+    assert {int(c) for c in np.flatnonzero(df * segments.DENSE_SHARE >= len(index))} == set(dense)

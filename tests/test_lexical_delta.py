@@ -65,6 +65,7 @@ def assert_same_as_built(index: LexicalIndex, docs: dict[int, dict[str, float]],
     """``index`` answers as ``LexicalIndex.build`` of ``docs`` does (bit for bit), and as
     the numpy oracle (to float32 precision)."""
     built = LexicalIndex.build(sorted(docs.items()), revision=index.revision)
+    built.main._dense = {}  # built: scored by scatter alone; index: by dense columns too
     assert index.ids.tolist() == built.ids.tolist() == sorted(docs)
     assert len(index) == len(docs) and index.postings == built.postings
     assert list(index.vocab) == list(built.vocab)
@@ -89,6 +90,13 @@ def assert_same_as_built(index: LexicalIndex, docs: dict[int, dict[str, float]],
         for tid in some[:2]:
             assert index.row_terms(tid) == built.row_terms(tid)
             assert index.shared_terms(q, tid, top=50) == built.shared_terms(qb, tid, top=50)
+    # A stored task as a query: from its row's postings, as from its terms.
+    for tid, terms in docs.items():
+        own, analysed = index.task_query(tid), built.query(terms)
+        assert own is not None
+        assert own.columns.tolist() == analysed.columns.tolist()
+        assert np.array_equal(own.weights, analysed.weights)
+    assert index.task_query(10**7) is None
     # the whole matrix, as the experiments read it (a delta-backed index folds itself)
     assert index.indptr.tolist() == built.indptr.tolist()
     assert index.rows.tolist() == built.rows.tolist()

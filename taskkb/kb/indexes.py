@@ -195,8 +195,8 @@ class IndexesMixin:
     # -- the lexical index --------------------------------------------------------------
 
     def _lexical_path(self, profile: str = "tree") -> Path | None:
-        from taskkb.fields import FIELDS_VERSION
         from taskkb.location import lexical_file
+        from taskkb.versions import FIELDS_VERSION
 
         base = self._index_base()
         return None if base is None else lexical_file(base, profile, FIELDS_VERSION)
@@ -290,7 +290,9 @@ class IndexesMixin:
             path = paths[p]
             if (save or p in changed) and path is not None:
                 with contextlib.suppress(OSError):  # a read-only location: kept in memory
-                    live.save(path)
+                    # Where each row's postings are: for queries by a stored task's id,
+                    # which search the tree profile only.
+                    live.save(path, by_row=p == "tree")
 
     def _lexical_counts(self, r: Any, profiles: Sequence[str],
                         task_ids: Sequence[int] | None = None

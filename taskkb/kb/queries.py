@@ -118,6 +118,11 @@ class QueriesMixin:
             raise TaskKBError("k must be at least 1")
         if isinstance(query, str):
             query = _checked_text(query)
+        with self.store.pinned():  # one read transaction for the query's reads
+            return self._similar(query, k, method, measure, category, explain, dense)
+
+    def _similar(self, query: Tree | int | str, k: int, method: str, measure: Measure,
+                 category: str | None, explain: bool, dense: str) -> list[Result]:
         if method in ("lexical", "hybrid"):
             return self._similar_fused(query, k, method, measure, category, explain, dense)
         vector, own = self.query_vector(query, method)
@@ -145,8 +150,11 @@ class QueriesMixin:
             return lexical, lexical.query(text_terms(query)), None
         lexical = self.sync_lexical("tree")
         if isinstance(query, int):
-            # The task's own terms, from its row (the light read: no dates, tags or hash):
-            # its TF-IDF row, without a scan of the index for it.
+            # The task's own terms: from its row in the index, else (a task the index does
+            # not hold) from its row in the store (the light read: no dates, tags or hash).
+            own = lexical.task_query(query) if not with_tree else None
+            if own is not None:
+                return lexical, own, None
             row = self.store.terms_row(query)
             if row is None:
                 self.get(query)  # an unknown id is the user's mistake: one clear line

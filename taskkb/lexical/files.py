@@ -13,15 +13,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from taskkb.fields import FIELDS_VERSION
 from taskkb.index import _atomic_write
 from taskkb.lexical.segments import Vocabulary, _held, _Segment
+from taskkb.versions import FIELDS_VERSION
 
 if TYPE_CHECKING:
     from taskkb.lexical.index import LexicalIndex
 
-MANIFEST_VERSION = 3  # 3: raw counts and tf by segment, a delta file beside the main one
-_MAGIC = b"TASKKB-LEXICAL-3\n"
+MANIFEST_VERSION = 4  # 3: raw counts and tf by segment, a delta file beside the main one;
+#                      4: where each row's postings are (a query by id reads its row)
+_MAGIC = b"TASKKB-LEXICAL-4\n"
 
 
 @dataclass(frozen=True)
@@ -130,23 +131,30 @@ def _segment_ok(ids: np.ndarray, indptr: np.ndarray, rows: np.ndarray, counts: n
         or (small and len(counts) and not bool(np.all(counts > 0))))
 
 
-_MAIN_TYPES = ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8")  # ids indptr rows counts tf
-                                                                 # norm offsets
+_MAIN_TYPES = ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8", "<i8", "<i4", "<i8")
+# ids indptr rows counts tf norm offsets, then by row: starts, positions (int32 or int64)
 
 
-def _save_main(path: Path, main: _Segment, revision: int, norm: np.ndarray | None) -> None:
+def _save_main(path: Path, main: _Segment, revision: int, by_row: bool,
+               norm: np.ndarray | None) -> None:
     blob, offsets = _vocab_blob(main.vocab)
     manifest = LexicalManifest(revision, len(main.ids), len(main.vocab), main.postings)
+    starts, positions = main.by_row() if by_row else (np.zeros(0, np.int64),
+                                                       np.zeros(0, np.int32))
+    narrow = positions.dtype == np.int32
     _write(path, _MAGIC, {"manifest": asdict(manifest), "generation": main.generation},
            blob, [(main.ids, "<i8"), (main.indptr, "<i8"), (main.rows, "<i4"),
                   (main.counts, "<f4"), (main.tf, "<f4"),
-                  (norm if norm is not None else np.zeros(0), "<f8"), (offsets, "<i8")])
+                  (norm if norm is not None else np.zeros(0), "<f8"), (offsets, "<i8"),
+                  (starts, "<i8"), (positions if narrow else np.zeros(0), "<i4"),
+                  (np.zeros(0) if narrow else positions, "<i8")])
     main.revision = revision
 
 
 def _load_main(path: Path) -> tuple[_Segment, np.ndarray | None]:
     head, blob, arrays = _read(path, _MAGIC, _MAIN_TYPES)
-    ids, indptr, rows, counts, tf, norm, offsets = arrays
+    ids, indptr, rows, counts, tf, norm, offsets, starts, narrow, wide = arrays
+    positions = narrow if len(narrow) else wide
     try:
         manifest = LexicalManifest(**head["manifest"])
         generation = str(head["generation"])
@@ -156,12 +164,17 @@ def _load_main(path: Path) -> tuple[_Segment, np.ndarray | None]:
             or not _segment_ok(ids, indptr, rows, counts, offsets, len(blob))
             or len(ids) != manifest.count or len(offsets) != manifest.terms + 1
             or len(rows) != manifest.postings or len(tf) != len(rows)
-            or len(norm) not in (0, len(ids))):
+            or len(norm) not in (0, len(ids))
+            or (len(starts) and (len(starts) != len(ids) + 1 or len(positions) != len(rows)
+                                 or int(starts[0]) != 0 or int(starts[-1]) != len(rows)
+                                 or bool(np.any(np.diff(starts) < 0))))):
         raise ValueError(f"lexical index {path}: inconsistent ({manifest})")
     # rows, counts and tf stay views of the mapped file: a query reads only its terms'
     # postings from disk.
     main = _Segment(ids.astype(np.int64), Vocabulary(blob, offsets), indptr.astype(np.int64),
                     rows, counts, tf, generation=generation, revision=manifest.revision)
+    if len(starts):  # mapped; each row's positions are checked when read
+        main._by_row = (starts, positions)
     return main, (norm if len(norm) else None)
 
 

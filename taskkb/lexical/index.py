@@ -335,13 +335,47 @@ class LexicalIndex:
             elif count > 0:
                 cols.append(col)
                 tfs.append(count)
-        if not cols:
+        return self._query_vector(np.array(cols, dtype=np.int64),
+                                  np.array(tfs, dtype=np.float64), unknown)
+
+    def _query_vector(self, c: np.ndarray, counts: np.ndarray, unknown: int = 0
+                      ) -> QueryVector:
+        """The unit TF-IDF vector of some columns' counts (columns distinct, counts > 0)."""
+        if not len(c):
             return QueryVector(np.zeros(0, np.int64), np.zeros(0), unknown)
-        c = np.array(cols, dtype=np.int64)
-        w = (1.0 + np.log(np.array(tfs, dtype=np.float64))) * self.idf[c]
+        w = (1.0 + np.log(counts)) * self.idf[c]
         order = np.argsort(c)
         c, w = c[order], w[order]
         return QueryVector(c, w / float(np.linalg.norm(w)), unknown)
+
+    def task_query(self, task_id: int) -> QueryVector | None:
+        """A stored task's terms as a query: the vector :meth:`query` makes of the terms
+        it was indexed with, from its row's postings (where each row's are is kept beside
+        them), without reading and analysing its tree again. None when the task is not
+        in the index (or its row does not check out)."""
+        v = self._view
+        at = int(np.searchsorted(v.ids, task_id))
+        if at >= len(v.ids) or int(v.ids[at]) != task_id:
+            return None
+        d = self.delta
+        r = int(np.searchsorted(d.ids, task_id))
+        if r < len(d.ids) and int(d.ids[r]) == task_id:
+            seg, to_global = d, v.gcol_delta
+        else:
+            seg, to_global = self.main, v.gcol_main
+            r = int(np.searchsorted(seg.ids, task_id))
+        pos = seg.row_positions(r)
+        if pos is None or not len(pos):
+            return None
+        cols = np.searchsorted(seg.indptr, pos, side="right") - 1
+        if to_global is not None:
+            cols = np.asarray(to_global[cols], dtype=np.int64)
+            if bool(np.any(cols < 0)):
+                return None
+        # The counts are whole numbers (weights of 1 to 4 times term counts): exact in
+        # float32, so the same float64 values as the analysed terms' counts.
+        return self._query_vector(cols, np.asarray(seg.counts, np.float32)[pos]
+                                  .astype(np.float64))
 
     def scores(self, q: QueryVector) -> np.ndarray:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
@@ -354,12 +388,21 @@ class LexicalIndex:
         acc = np.zeros(len(m.ids), dtype=np.float32)
         acc_d = np.zeros(len(d.ids), dtype=np.float32)
         indptr, rows, tf = m.indptr, m.rows, m.tf
+        dense = m.dense_columns()
+        part = np.empty(len(m.ids) if dense else 0, dtype=np.float32)
         for col, w in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
             f = np.float32(w * v.idf[col])
             c = col if v.g_main is None else int(v.g_main[col])
             if c >= 0:
-                lo, hi = int(indptr[c]), int(indptr[c + 1])
-                np.add.at(acc, rows[lo:hi], f * tf[lo:hi])
+                column = dense.get(c)
+                if column is not None:
+                    # The same float32 products and sums (a row without the term adds
+                    # an exact 0): the scores are bit for bit those of the scatter.
+                    np.multiply(column, f, out=part)
+                    acc += part
+                else:
+                    lo, hi = int(indptr[c]), int(indptr[c + 1])
+                    np.add.at(acc, rows[lo:hi], f * tf[lo:hi])
             if v.g_delta is not None:
                 c = int(v.g_delta[col])
                 if c >= 0:
@@ -475,12 +518,13 @@ class LexicalIndex:
         """This index's manifest."""
         return LexicalManifest(self.revision, len(self), len(self._view.idf), self.postings)
 
-    def save(self, path: Path) -> None:
+    def save(self, path: Path, *, by_row: bool = True) -> None:
         """The main segment (unless ``path`` already holds it) and the delta beside it
         (:func:`delta_path`), each written atomically. The delta names the main file's
         content it applies to: a main file folded or rebuilt since (by this process or
         another) makes an old delta file inert, so no order of crashes pairs the two
-        wrongly."""
+        wrongly. ``by_row``: with where each row's postings are (:meth:`task_query` reads
+        them; 4 bytes a posting)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         main = self.main
         on_disk = _generation_of(path)
@@ -491,7 +535,7 @@ class LexicalIndex:
                 # up from. Not replaced by a whole main file for a small change (two
                 # servers would write their main files in turn).
                 return
-            _save_main(path, main, self.revision if self.alone else main.revision,
+            _save_main(path, main, self.revision if self.alone else main.revision, by_row,
                        self._view.norm if self.alone else None)
         extra = delta_path(path)
         if self.alone and _revision_of(path) == self.revision:

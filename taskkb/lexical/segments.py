@@ -6,6 +6,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import os
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -57,6 +58,19 @@ def _tf(counts: np.ndarray) -> np.ndarray:
     return w
 
 
+DENSE_SHARE = 8
+"""A term in at least 1/DENSE_SHARE of a segment's rows has its column kept dense as well
+(once the segment has answered a second query): scoring it is then two passes over a row
+array instead of a scatter per posting, several times faster for such terms."""
+DENSE_BUDGET = 64 << 20
+"""Bytes of dense columns per segment at most (the most frequent terms first)."""
+
+
+def _position_type(postings: int) -> type:
+    """The integer type of posting positions: int32 while they fit."""
+    return np.int32 if postings < 2**31 else np.int64
+
+
 def _generation() -> str:
     """A fresh name for a main file's content, which its delta file refers to."""
     return os.urandom(8).hex()
@@ -83,6 +97,10 @@ class _Segment:
         self.revision = revision  # the store revision this segment was made at (main)
         self.norm = norm  # float64 (n,): row norms when this segment is the whole index
         self._memo: dict[str, int] = {}
+        self._by_row: tuple[np.ndarray, np.ndarray] | None = None
+        self._dense: dict[int, np.ndarray] | None = None
+        self._scored = 0
+        self._dense_lock = threading.Lock()
 
     @classmethod
     def empty(cls) -> _Segment:
@@ -107,9 +125,65 @@ class _Segment:
         self._memo[term] = found
         return found
 
+    def dense_columns(self) -> dict[int, np.ndarray]:
+        """Column -> tf of every row (float32, 0 where the term is absent) for the terms in
+        at least 1/:data:`DENSE_SHARE` of the rows, within :data:`DENSE_BUDGET`; empty
+        until the second call (a one-shot query does not pay for building them)."""
+        if self._dense is not None:
+            return self._dense
+        self._scored += 1
+        if self._scored < 2:
+            return {}
+        with self._dense_lock:
+            if self._dense is None:
+                n = len(self.ids)
+                df = np.diff(self.indptr)
+                wide = np.flatnonzero(df * DENSE_SHARE >= max(n, 1))
+                wide = wide[np.argsort(-df[wide], kind="stable")][:DENSE_BUDGET // max(4 * n, 1)]
+                dense = {}
+                for c in wide.tolist():
+                    lo, hi = int(self.indptr[c]), int(self.indptr[c + 1])
+                    column = np.zeros(n, dtype=np.float32)
+                    column[self.rows[lo:hi]] = self.tf[lo:hi]
+                    dense[c] = column
+                self._dense = dense
+        return self._dense
+
+    def by_row(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where each row's postings are: ``(starts, positions)``, row ``r``'s postings
+        being ``positions[starts[r]:starts[r + 1]]`` in column order (int64 starts, int32
+        positions while they fit). Read from the main file, else derived once (a stable
+        sort of the rows: a fraction of a second at 100k tasks)."""
+        if self._by_row is None:
+            rows = np.asarray(self.rows)
+            starts = np.zeros(len(self.ids) + 1, dtype=np.int64)
+            np.cumsum(np.bincount(rows, minlength=len(self.ids)), out=starts[1:])
+            order = np.argsort(rows, kind="stable")
+            self._by_row = (starts, order.astype(_position_type(len(rows))))
+        return self._by_row
+
+    def row_positions(self, row: int) -> np.ndarray | None:
+        """The posting positions of one row, in column order (int64), from :meth:`by_row`;
+        None when they do not check out (a damaged file: each must be a posting of
+        ``row``)."""
+        starts, order = self.by_row()
+        if not 0 <= row < len(starts) - 1:
+            return None
+        lo, hi = int(starts[row]), int(starts[row + 1])
+        if not 0 <= lo <= hi <= len(order):
+            return None
+        pos = np.asarray(order[lo:hi], dtype=np.int64)
+        if len(pos) and (int(pos.min()) < 0 or int(pos.max()) >= len(self.rows)
+                         or not bool(np.all(np.asarray(self.rows)[pos] == row))):
+            return None
+        return pos
+
     def row_postings(self, row: int) -> tuple[np.ndarray, np.ndarray]:
-        """(columns, posting positions) of one row: a scan over all postings."""
-        pos = np.flatnonzero(np.asarray(self.rows) == row)
+        """(columns, posting positions) of one row (from :meth:`by_row` when it is at hand,
+        else a scan over all postings)."""
+        pos = self.row_positions(row) if self._by_row is not None else None
+        if pos is None:
+            pos = np.flatnonzero(np.asarray(self.rows) == row)
         return np.searchsorted(self.indptr, pos, side="right") - 1, pos
 
     def as_counts(self) -> tuple[Any, list[str]]:

@@ -5,6 +5,7 @@ package; ``taskkb.store`` re-exports them on first use (see its docstring)."""
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Concatenate, ParamSpec, TypeVar
@@ -168,6 +169,7 @@ class Store:
         self._engine = engine
         self._writer = engine.execution_options(**{_WRITE: True})
         self.url = url
+        self._pinned = threading.local()  # .reader: this thread's pinned snapshot
 
     @property
     def dialect(self) -> str:
@@ -194,7 +196,12 @@ class Store:
 
     @contextmanager
     def snapshot(self) -> Iterator[Reader]:
-        """A consistent read view (one read transaction) for several queries."""
+        """A consistent read view (one read transaction) for several queries; inside
+        :meth:`pinned`, the pinned one."""
+        pinned = getattr(self._pinned, "reader", None)
+        if pinned is not None:
+            yield pinned
+            return
         conn = self._engine.connect()
         if self.dialect == "postgresql":
             conn = conn.execution_options(isolation_level="REPEATABLE READ")
@@ -203,6 +210,23 @@ class Store:
                 yield Reader(conn)
         finally:
             conn.close()
+
+    @contextmanager
+    def pinned(self) -> Iterator[Reader]:
+        """One snapshot for every read this thread makes until the block ends (each
+        :meth:`snapshot` and read shortcut in it is this one): a query's reads see one
+        state of the store, in one read transaction rather than one each. Writes
+        (:meth:`transaction`) are not part of it, and a pinned snapshot does not see them."""
+        if getattr(self._pinned, "reader", None) is not None:
+            yield self._pinned.reader
+            return
+        with self.snapshot() as reader:
+            reader.stable = True
+            self._pinned.reader = reader
+            try:
+                yield reader
+            finally:
+                self._pinned.reader = None
 
     @contextmanager
     def transaction(self) -> Iterator[Transaction]:

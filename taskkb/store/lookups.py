@@ -76,17 +76,31 @@ class Lookups:
     def over(cls, conn: Any) -> Lookups:
         """The full form: over a SQLAlchemy ``Connection`` (inside its transaction)."""
         style = conn.dialect.paramstyle
-        if style in ("named", "qmark", "numeric"):  # sqlite3 takes :name whatever it says
-            def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
-                return [tuple(r) for r in conn.exec_driver_sql(sql, dict(params))]
-        elif style == "pyformat":
+        if style in ("named", "qmark", "numeric", "pyformat"):
+            # The driver's own cursor on the connection, inside its transaction: a small
+            # read costs a tenth of one through SQLAlchemy's result machinery. Its errors
+            # are raised as SQLAlchemy's, as every other read's are.
+            import sqlalchemy as sa
+
+            dbapi = conn.connection.dbapi_connection
+            error = conn.dialect.loaded_dbapi.Error
             cache: dict[str, str] = {}
+            # sqlite3 takes :name whatever it says; psycopg wants %(name)s.
+            translate = _pyformat if style == "pyformat" else str
 
             def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
                 text = cache.get(sql)
                 if text is None:
-                    text = cache[sql] = _pyformat(sql)
-                return [tuple(r) for r in conn.exec_driver_sql(text, dict(params))]
+                    text = cache[sql] = translate(sql)
+                try:
+                    cur = dbapi.cursor()
+                    try:
+                        cur.execute(text, dict(params))
+                        return [tuple(r) for r in cur.fetchall()]
+                    finally:
+                        cur.close()
+                except error as exc:
+                    raise sa.exc.DBAPIError.instance(text, params, exc, error) from exc
         else:
             import sqlalchemy as sa
 

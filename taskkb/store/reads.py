@@ -104,10 +104,17 @@ class Reader:
         self._conn = conn
         self.lookups = Lookups.over(conn)
         """The small reads of a query, as the light path runs them (one SQL text each)."""
+        self.stable = False
+        """True for a read-only snapshot (:meth:`Store.pinned`): its revision is read once."""
+        self._revision: int | None = None
 
     def revision(self) -> int:
         """The store's generation: it grows with every committed change, by any process."""
-        return self.lookups.revision()
+        if not self.stable:
+            return self.lookups.revision()
+        if self._revision is None:
+            self._revision = self.lookups.revision()
+        return self._revision
 
     def is_empty(self) -> bool:
         """Whether there is no stored task (cheaper than ``count() == 0``)."""
