@@ -126,3 +126,34 @@ def test_light_form_reads_one_snapshot(tmp_path: Path) -> None:
         assert fresh.summaries(ids)[ids[0]].category == "changed"
     finally:
         con.close()
+
+
+def test_a_pinned_snapshot_is_one_read_transaction(kb: KnowledgeBase) -> None:
+    """Inside ``Store.pinned`` every read shortcut and snapshot is one transaction: a commit
+    made meanwhile (by another connection) is seen by none of them, and by the next read
+    after the block."""
+    store = kb.store
+    ids = store.task_ids()[:3]
+    with store.pinned() as pinned:
+        revision = store.revision()
+        before = store.get_task_summaries(ids)
+        with store.snapshot() as inner:
+            assert inner is pinned
+        kb.remove_many([ids[0]])  # a write of its own: committed, another connection
+        assert store.revision() == revision
+        assert [t.id for t in store.get_task_summaries(ids)] == [t.id for t in before]
+        with store.snapshot() as inner:
+            assert inner.lookups.summaries([ids[0]])  # still there in this snapshot
+    assert store.revision() > revision
+    assert [t.id for t in store.get_task_summaries(ids)] == ids[1:]
+
+
+def test_a_lookup_error_is_raised_as_sqlalchemys(kb: KnowledgeBase) -> None:
+    """The lookups run on the driver's own cursor; its errors still come out as SQLAlchemy
+    errors, which the CLI and the server turn into one clear line."""
+    import sqlalchemy as sa
+
+    with kb.store.snapshot() as reader:
+        with pytest.raises(sa.exc.DBAPIError) as info:
+            reader.lookups._run("SELECT no_such_column FROM tasks", {})
+    assert "no_such_column" in str(info.value)
