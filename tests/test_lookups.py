@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from taskkb.errors import TaskKBError
 from taskkb.kb import KnowledgeBase
 from taskkb.store.lookups import Lookups, _pyformat
 
@@ -153,7 +154,28 @@ def test_a_lookup_error_is_raised_as_sqlalchemys(kb: KnowledgeBase) -> None:
     errors, which the CLI and the server turn into one clear line."""
     import sqlalchemy as sa
 
-    with kb.store.snapshot() as reader:
-        with pytest.raises(sa.exc.DBAPIError) as info:
-            reader.lookups._run("SELECT no_such_column FROM tasks", {})
+    with kb.store.snapshot() as reader, pytest.raises(sa.exc.DBAPIError) as info:
+        reader.lookups._run("SELECT no_such_column FROM tasks", {})
     assert "no_such_column" in str(info.value)
+
+
+@pytest.mark.parametrize("where", ["memory", "file"])
+def test_a_query_writes_nothing(tmp_path: Path, where: str) -> None:
+    """A query runs in one pinned read transaction and writes nothing, not even a model row
+    for a method nothing was embedded with: on an in-memory store (one connection) a write
+    inside the pinned read would fail; on any store it would take the writer's lock."""
+    url = "sqlite:///:memory:" if where == "memory" else f"sqlite:///{tmp_path / 'kb.sqlite'}"
+    kb = KnowledgeBase(url)
+    kb.ingest([str(ROOT / "corpus" / "train" / "cooking")])
+    kb._model_ids.clear()
+    kb._indexes.clear()
+    revision, models = kb.store.revision(), kb.store.models()
+    task = kb.store.task_ids()[0]
+    assert kb.similar(task, 3, method="hybrid")
+    assert kb.similar(task, 3, method="word")
+    for method, dense in (("typed", "word"), ("hybrid", "typed")):
+        with pytest.raises(TaskKBError, match="no 'typed' embedding"):
+            kb.similar(task, 3, method=method, dense=dense)
+    with pytest.raises(TaskKBError, match="no stored task has a 'typed' vector"):
+        kb.search_vector(np.ones(kb.method("typed").identity.dim, np.float32), method="typed")
+    assert kb.store.revision() == revision and kb.store.models() == models

@@ -78,7 +78,12 @@ class IndexesMixin:
         revision = self.store.revision()
         if live is not None and live.revision == revision:
             return live.index
-        model = self.store.get_or_create_model(identity)
+        model = self.store.find_model(identity)
+        if model is None:
+            # No vector of this model is stored: nothing to index (and a query writes
+            # nothing: the model's row is made by the first ingest that embeds with it).
+            self._indexes.pop(name, None)
+            return VectorIndex(identity.dim, kind=self.index_kind)
         path = self._index_path(name, identity.name, identity.checksum)
         model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
         if live is None and path is not None and path.exists():

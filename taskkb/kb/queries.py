@@ -51,11 +51,14 @@ class QueriesMixin:
         m = self.method(method)
         if isinstance(query, int):
             model_id = self._model_ids.get(method)
-            if model_id is None:
-                model_id = self._model_ids[method] = self.store.get_or_create_model(
-                    m.identity).id
             with self.store.snapshot() as reader:
-                blob = reader.lookups.vector(query, method, model_id)
+                if model_id is None:  # read, not made: no vector of it is stored yet
+                    ident = m.identity
+                    model_id = reader.lookups.model_id(ident.name, ident.dim, ident.checksum)
+                    if model_id is not None:
+                        self._model_ids[method] = model_id
+                blob = (None if model_id is None
+                        else reader.lookups.vector(query, method, model_id))
             if blob is None:
                 self.get(query)  # unknown id: the user's mistake
                 raise TaskKBError(f"task {query} has no {method!r} embedding; ingest it with "

@@ -272,6 +272,7 @@ class Store:
     ids_by_content_hash = _read(Reader.ids_by_content_hash)
     sources_of = _read(Reader.sources_of)
     models = _read(Reader.models)
+    find_model = _read(Reader.find_model)
     embedding_stats = _read(Reader.embedding_stats)
     max_embedding_id = _read(Reader.max_embedding_id)
     source_stats = _read(Reader.source_stats)
