@@ -53,7 +53,11 @@ def dense_cosines(index: VectorIndex, vector: np.ndarray, ids: np.ndarray) -> np
     if norm == 0 or not held.any():
         return out
     unit = index.unit_vectors(ids[held])
-    out[held] = np.clip(unit @ (np.asarray(vector, dtype=np.float64) / norm), -1, 1)
+    # Row by row (a product and a sum per row), not a matrix product: BLAS may round a
+    # row's dot product differently with the number of rows, and a task's cosine must not
+    # depend on which other tasks are candidates.
+    products = unit * (np.asarray(vector, dtype=np.float64) / norm)
+    out[held] = np.clip(products.sum(axis=1), -1, 1)
     return out
 
 
@@ -73,23 +77,48 @@ def fuse(
     exclude = [int(i) for i in exclude]
     want = max(pool, k)
     all_lex = lexical.scores(q)
-    lex_ids, _ = lexical.top(all_lex, want, exclude=exclude, allow=allow)
-    candidates = set(lex_ids.tolist())
-    if float(np.linalg.norm(vector)) > 0 and len(index):
+    lex_ids, lex_best = lexical.top(all_lex, want, exclude=exclude, allow=allow)
+    ids, lex, dense, score = _scored(lexical, all_lex, index, vector, alpha, lex_ids)
+    if float(np.linalg.norm(vector)) > 0 and len(index) and not _settled(
+            score, k, lex_best, want, alpha):
         hits = index.search(np.asarray(vector)[None, :], want, exclude=exclude, allow=allow)[0]
-        candidates.update(hits.ids.tolist())
-    if not candidates:
+        more = np.union1d(lex_ids, hits.ids)
+        if len(more) > len(ids):
+            ids, lex, dense, score = _scored(lexical, all_lex, index, vector, alpha, more)
+    if not len(ids):
         return []
-    ids = np.array(sorted(candidates), dtype=np.int64)
+    order = np.lexsort((ids, -score))[:k]
+    return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]
+
+
+def _scored(lexical: LexicalIndex, all_lex: np.ndarray, index: VectorIndex,
+            vector: np.ndarray, alpha: float, candidates: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates (ascending ids) with their lexical, dense and fused scores."""
+    ids = np.unique(np.asarray(candidates, dtype=np.int64))
     lex = np.zeros(len(ids))
-    if len(lexical.ids):
+    if len(lexical.ids) and len(ids):
         rows = np.minimum(np.searchsorted(lexical.ids, ids), len(lexical.ids) - 1)
         hit = lexical.ids[rows] == ids
         lex[hit] = all_lex[rows[hit]]
     dense = dense_cosines(index, vector, ids)
-    score = (1 - alpha) * lex + alpha * dense
-    order = np.lexsort((ids, -score))[:k]
-    return [Fused(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]
+    return ids, lex, dense, (1 - alpha) * lex + alpha * dense
+
+
+def _settled(score: np.ndarray, k: int, lex_best: np.ndarray, want: int, alpha: float
+             ) -> bool:
+    """Whether the ``k`` best of the lexical candidates are the ``k`` best of all tasks,
+    without the dense search: a task that is not a candidate has a lexical score of at
+    most the ``want``-th best (0 when fewer tasks share a term) and a cosine of at most
+    1, so a fused score of at most ``(1 - alpha) * floor + alpha``; when the k-th best
+    candidate scores above that (the same float operations, which are monotonic), no
+    other task can be among the ``k`` best, nor tie with them. With the small dense
+    weights of :data:`ALPHA_TREE` and :data:`ALPHA_TEXT` that is most queries."""
+    if len(score) < k:
+        return False
+    floor = float(lex_best[-1]) if len(lex_best) >= want else 0.0
+    kth = float(-np.partition(-score, k - 1)[k - 1])
+    return kth > (1 - alpha) * floor + alpha * 1.0
 
 
 def explanation(

@@ -480,3 +480,55 @@ def test_an_ingest_catches_up_lexical_indexes_that_exist(tmp_path: Path) -> None
         report = kb.check_lexical()
         assert report["status"] == "ok", report  # caught up by the ingest, on disk
         assert report["tasks_in_index"] == kb.count()
+
+
+def _fuse_by_union(lexical, q, index, vector, k, alpha, exclude, pool):
+    """The fusion as it was first written (the oracle): the union of both signals' ``pool``
+    best, every candidate scored exactly, the ``k`` best."""
+    from taskkb.hybrid import dense_cosines
+
+    want = max(pool, k)
+    all_lex = lexical.scores(q)
+    lex_ids, _ = lexical.top(all_lex, want, exclude=exclude)
+    candidates = set(lex_ids.tolist())
+    if float(np.linalg.norm(vector)) > 0 and len(index):
+        candidates.update(index.search(np.asarray(vector)[None, :], want,
+                                       exclude=exclude)[0].ids.tolist())
+    ids = np.array(sorted(candidates), dtype=np.int64)
+    rows = np.searchsorted(lexical.ids, ids)
+    lex = np.where(lexical.ids[np.minimum(rows, len(lexical.ids) - 1)] == ids,
+                   all_lex[np.minimum(rows, len(lexical.ids) - 1)], 0.0)
+    dense = dense_cosines(index, vector, ids)
+    score = (1 - alpha) * lex + alpha * dense
+    order = np.lexsort((ids, -score))[:k]
+    return [(int(ids[i]), float(score[i]), float(lex[i]), float(dense[i])) for i in order]
+
+
+def test_fusion_skips_the_dense_search_only_when_it_cannot_change_the_answer(
+        kb: KnowledgeBase, monkeypatch) -> None:
+    """Without the dense search when the lexical candidates settle the answer (see
+    ``hybrid._settled``), the same answers as the union of both signals' candidates, bit for
+    bit, over weights from lexical-only to dense-only and pools from tiny to all; both
+    branches are taken."""
+    from taskkb import hybrid
+
+    taken = {True: 0, False: 0}
+    settled = hybrid._settled
+
+    def counting(*args):
+        out = settled(*args)
+        taken[out] += 1
+        return out
+
+    monkeypatch.setattr(hybrid, "_settled", counting)
+    lexical, index = kb.sync_lexical("tree"), kb.sync_index("word")
+    for task in kb.store.task_ids()[::3]:
+        q = lexical.task_query(task)
+        vector, _ = kb.query_vector(task, "word")
+        for alpha in (0.0, 0.001, ALPHA_TREE, 0.3, 0.9, 1.0):
+            for k, pool in ((1, 1), (3, 4), (5, 10), (10, 100)):
+                got = hybrid.fuse(lexical, q, index, vector, k, alpha, exclude=(task,),
+                                  pool=pool)
+                want = _fuse_by_union(lexical, q, index, vector, k, alpha, (task,), pool)
+                assert [(f.task_id, f.score, f.lexical, f.dense) for f in got] == want
+    assert taken[True] > 0 and taken[False] > 0
