@@ -82,7 +82,7 @@ def fuse(
     if float(np.linalg.norm(vector)) > 0 and len(index) and not _settled(
             score, k, lex_best, want, alpha):
         hits = index.search(np.asarray(vector)[None, :], want, exclude=exclude, allow=allow)[0]
-        more = np.union1d(lex_ids, hits.ids)
+        more = np.array(sorted({*lex_ids.tolist(), *hits.ids.tolist()}), dtype=np.int64)
         if len(more) > len(ids):
             ids, lex, dense, score = _scored(lexical, all_lex, index, vector, alpha, more)
     if not len(ids):
@@ -95,7 +95,8 @@ def _scored(lexical: LexicalIndex, all_lex: np.ndarray, index: VectorIndex,
             vector: np.ndarray, alpha: float, candidates: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The candidates (ascending ids) with their lexical, dense and fused scores."""
-    ids = np.unique(np.asarray(candidates, dtype=np.int64))
+    # A Python sort of a few hundred ids: np.unique's first call in a process costs 10 ms.
+    ids = np.array(sorted(set(np.asarray(candidates).tolist())), dtype=np.int64)
     lex = np.zeros(len(ids))
     if len(lexical.ids) and len(ids):
         rows = np.minimum(np.searchsorted(lexical.ids, ids), len(lexical.ids) - 1)

@@ -16,7 +16,6 @@ Every failure a user can cause is a one-line ``ModelError``.
 
 from __future__ import annotations
 
-import logging
 import os
 import re
 import threading
@@ -499,6 +498,7 @@ def _load_gensim_data(name: str) -> WordVectors:
 
 
 def _download_gensim_data(name: str) -> Path:
+    import logging
     from urllib.parse import urlparse
 
     import gensim.downloader as api

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from taskkb.store.packing import unpack
-from taskkb.store.records import TaskSummary
+from taskkb.store.summary import TaskSummary
 
 Run = Callable[[str, Mapping[str, Any]], list[tuple]]
 """Runs one statement (SQL with ``:name`` parameters) and returns its rows as tuples."""

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
+from taskkb.store.summary import TaskSummary as TaskSummary  # re-exported with the others
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -95,18 +97,6 @@ class AddOutcome:
     status: Status
     task_id: int
     replaced: int | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class TaskSummary:
-    """The light form of a stored task: what a result or a listing shows (no tree, no
-    source text)."""
-
-    id: int
-    tree_id: str
-    category: str | None
-    source: str
-    tags: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
