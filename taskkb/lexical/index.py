@@ -409,11 +409,10 @@ class LexicalIndex:
                     lo, hi = int(d.indptr[c]), int(d.indptr[c + 1])
                     np.add.at(acc_d, d.rows[lo:hi], f * d.tf[lo:hi])
         if v.main_pos is None:
-            out = acc.astype(np.float64)
-        else:
-            out = np.zeros(len(v.ids), dtype=np.float64)
-            out[v.main_pos] = acc[v.main_rows]
-            out[v.delta_pos] = acc_d
+            return np.divide(acc, v.norm, dtype=np.float64)  # float32 -> float64 is exact
+        out = np.zeros(len(v.ids), dtype=np.float64)
+        out[v.main_pos] = acc[v.main_rows]
+        out[v.delta_pos] = acc_d
         out /= v.norm
         return out
 

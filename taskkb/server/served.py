@@ -243,14 +243,16 @@ class ServedKB:
         if not self.kb.loaded(dense):  # a model's first load takes seconds: not here
             return False, None
         wanted = dense | set(self.kb.pinned_dense)
-        if not self._current(self.kb.store.revision(), wanted,
-                             lexical or self._lexical_wanted):
-            return False, None
-        with self._gate.try_shared() as got:
-            if not got:
+        # One read transaction for the check and the query's reads (Store.pinned).
+        with self.kb.store.pinned():
+            if not self._current(self.kb.store.revision(), wanted,
+                                 lexical or self._lexical_wanted):
                 return False, None
-            with self.kb.freeze():
-                return True, fn(self.kb)
+            with self._gate.try_shared() as got:
+                if not got:
+                    return False, None
+                with self.kb.freeze():
+                    return True, fn(self.kb)
 
     def read(self, fn: Callable[[KnowledgeBase], _T], *, dense: Iterable[str] = (),
              lexical: bool = False) -> _T:
