@@ -404,17 +404,17 @@ class FlatVectors(_IdTable):
         self.max_id = int(ids[-1]) if len(ids) else 0
 
     @classmethod
-    def open(cls, path: Path) -> tuple[FlatVectors, Manifest]:
+    def open(cls, path: Path, *, populate: bool = True) -> tuple[FlatVectors, Manifest]:
         """Map a flat index file written by :meth:`VectorIndex.save`; ValueError when it is
-        not one, or anything is off."""
+        not one, or anything is off. ``populate``: its pages mapped in one call, for a
+        query that scans them all (one fault per page costs more than the scan); not for
+        one that reads a few rows (a hybrid query, whose dense search is mostly skipped)."""
         import mmap
 
+        flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if populate else 0)
         try:
             with open(path, "rb") as fh:
-                # Read-only, its pages mapped in one call (a scan touches them all;
-                # one fault per page costs more than the scan).
-                mapped = mmap.mmap(fh.fileno(), 0, flags=mmap.MAP_SHARED
-                                   | getattr(mmap, "MAP_POPULATE", 0), prot=mmap.PROT_READ)
+                mapped = mmap.mmap(fh.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
             if mapped[: len(_MAGIC)] != _MAGIC:
                 raise ValueError("not a taskkb index file")
             at = len(_MAGIC)

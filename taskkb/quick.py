@@ -73,7 +73,7 @@ def _answer(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     file = index_file(index_dir_of(path), "word", identity.name, identity.checksum, "flat")
     if not file.exists():
         return None
-    index, manifest = FlatVectors.open(file)
+    index, manifest = FlatVectors.open(file, populate=method != "hybrid")
     model_key = f"{identity.name}:{identity.dim}:{identity.checksum}"
     if (manifest.revision, manifest.model, manifest.kind) != (revision, model_key, "flat"):
         return None
