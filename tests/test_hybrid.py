@@ -17,6 +17,7 @@ from taskkb.errors import TaskKBError
 from taskkb.fields import stored_terms, text_terms
 from taskkb.formats import read_file
 from taskkb.hybrid import ALPHA_TEXT, ALPHA_TREE
+from taskkb.index import FlatVectors
 from taskkb.kb import KnowledgeBase
 from taskkb.lexical import LexicalIndex
 from taskkb.tree import Kind, Tree
@@ -521,14 +522,19 @@ def test_fusion_skips_the_dense_search_only_when_it_cannot_change_the_answer(
         return out
 
     monkeypatch.setattr(hybrid, "_settled", counting)
-    lexical, index = kb.sync_lexical("tree"), kb.sync_index("word")
+    lexical, index = kb.sync_lexical("tree"), kb.sync_index("word", save=True)
+    # The one-shot path's index: the saved file, mapped (unpopulated), scanned with numpy.
+    identity = kb.method("word").identity
+    mapped, _ = FlatVectors.open(kb._index_path("word", identity.name, identity.checksum),
+                                 populate=False)
     for task in kb.store.task_ids()[::3]:
         q = lexical.task_query(task)
         vector, _ = kb.query_vector(task, "word")
         for alpha in (0.0, 0.001, ALPHA_TREE, 0.3, 0.9, 1.0):
             for k, pool in ((1, 1), (3, 4), (5, 10), (10, 100)):
-                got = hybrid.fuse(lexical, q, index, vector, k, alpha, exclude=(task,),
-                                  pool=pool)
                 want = _fuse_by_union(lexical, q, index, vector, k, alpha, (task,), pool)
-                assert [(f.task_id, f.score, f.lexical, f.dense) for f in got] == want
+                for vectors in (index, mapped):
+                    got = hybrid.fuse(lexical, q, vectors, vector, k, alpha,
+                                      exclude=(task,), pool=pool)
+                    assert [(f.task_id, f.score, f.lexical, f.dense) for f in got] == want
     assert taken[True] > 0 and taken[False] > 0
