@@ -583,7 +583,7 @@ def _main_file_layout(raw: bytes) -> tuple[int, dict[str, int]]:
     return vocab_at, offsets
 
 
-@pytest.mark.parametrize("damage", ["row", "indptr", "vocabulary", "starts"])
+@pytest.mark.parametrize("damage", ["row", "negative row", "indptr", "vocabulary", "starts"])
 def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str) -> None:
     """Lengths right, contents wrong: load refuses it (so the knowledge base rebuilds it)
     rather than answer from it or crash on it."""
@@ -594,6 +594,8 @@ def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str)
     vocab_at, offsets = _main_file_layout(raw)
     if damage == "row":
         raw[offsets["rows"] : offsets["rows"] + 4] = np.array([10**6], "<i4").tobytes()
+    elif damage == "negative row":
+        raw[offsets["rows"] : offsets["rows"] + 4] = np.array([-3], "<i4").tobytes()
     elif damage == "indptr":
         raw[offsets["indptr"] + 8 : offsets["indptr"] + 16] = np.array([10**6], "<i8").tobytes()
     elif damage == "starts":

@@ -127,7 +127,8 @@ def _segment_ok(ids: np.ndarray, indptr: np.ndarray, rows: np.ndarray, counts: n
         or (len(indptr) > 1 and bool(np.any(np.diff(indptr) <= 0)))
         or int(indptr[-1]) != len(rows) or len(counts) != len(rows)
         or (len(ids) > 1 and bool(np.any(np.diff(ids) <= 0)))
-        or (len(rows) and (int(rows.min()) < 0 or int(rows.max()) >= len(ids)))
+        # One pass: as uint32 a negative row is above any row count.
+        or (len(rows) and int(np.asarray(rows, "<i4").view("<u4").max()) >= len(ids))
         or (small and len(counts) and not bool(np.all(counts > 0))))
 
 
