@@ -91,16 +91,17 @@ def fused_results(fused: list[Fused], rows: Mapping[int, tuple[str, str | None, 
     from taskkb.similarity import angular_from_cosine
 
     magnitude = _magnitudes([f.task_id for f in fused], index, vector)
+    angular = angular_from_cosine(np.array(  # Eq. (4) of all at once (the same values)
+        [f.dense if method == "hybrid" else f.lexical for f in fused], dtype=np.float64)
+    ).tolist()
     results = []
-    for f in fused:
+    for f, ang in zip(fused, angular, strict=True):
         row = rows.get(f.task_id)
         if row is None:
             continue  # removed by another process since the index was caught up
-        cos = f.dense if method == "hybrid" else f.lexical
         score = magnitude[f.task_id] if measure == "magnitude" else f.score
         results.append(Result(len(results) + 1, f.task_id, row[0], row[1], float(score),
-                              float(angular_from_cosine(np.array(cos))),
-                              magnitude[f.task_id], row[2]))
+                              float(ang), magnitude[f.task_id], row[2]))
     return results
 
 

@@ -551,9 +551,14 @@ def test_top_is_a_full_sort_of_the_positive_scores(seed: int) -> None:
             ok &= np.isin(index.ids, allow)
         rows = np.flatnonzero(ok)
         rows = rows[np.lexsort((index.ids[rows], -s[rows]))][:k]
+        before = s.copy()
         ids, scores = index.top(s, k, exclude=exclude, allow=allow)
+        assert np.array_equal(s, before)  # the excluded rows' scores are put back
         assert ids.tolist() == index.ids[rows].tolist()
         assert scores.tolist() == s[rows].tolist()
+        frozen = s.copy()
+        frozen.flags.writeable = False  # a read-only array is not written to
+        assert index.top(frozen, k, exclude=exclude, allow=allow)[0].tolist() == ids.tolist()
 
 
 def test_top_of_an_infinite_score_ends() -> None:

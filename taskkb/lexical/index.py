@@ -390,9 +390,11 @@ class LexicalIndex:
         indptr, rows, tf = m.indptr, m.rows, m.tf
         dense = m.dense_columns()
         part = np.empty(len(m.ids) if dense else 0, dtype=np.float32)
-        for col, w in zip(q.columns.tolist(), q.weights.tolist(), strict=True):
-            f = np.float32(w * v.idf[col])
-            c = col if v.g_main is None else int(v.g_main[col])
+        cols = q.columns
+        # Each term's factor (as float32: the same as one at a time) and main column.
+        factors = (q.weights * v.idf[cols]).astype(np.float32)
+        main_cols = (cols if v.g_main is None else v.g_main[cols]).tolist()
+        for col, f, c in zip(cols.tolist(), factors, main_cols, strict=True):
             if c >= 0:
                 column = dense.get(c)
                 if column is not None:
@@ -428,14 +430,19 @@ class LexicalIndex:
         ids = self.ids
         banned = np.fromiter((int(i) for i in exclude), dtype=np.int64)
         held = _held(ids, banned)  # the ids are sorted: a search each, not a scan
-        if held.any():
+        at = np.searchsorted(ids, banned[held])
+        if not s.flags.writeable:
             s = s.copy()
-            s[np.searchsorted(ids, banned[held])] = 0.0
+        kept = s[at]  # set to 0 for the selection and put back after, not a copy of s
         if allow is not None:
             s = np.where(np.isin(ids, allow), s, 0.0)
-        rows = _best_rows(s, k)
-        rows = rows[np.lexsort((ids[rows], -s[rows]))][:k]
-        return ids[rows], s[rows]
+        try:
+            s[at] = 0.0
+            rows = _best_rows(s, k)
+            rows = rows[np.lexsort((ids[rows], -s[rows]))][:k]
+            return ids[rows], s[rows]
+        finally:
+            s[at] = kept
 
     def rank_of(self, q: QueryVector, task_ids: Sequence[int], *, exclude: Iterable[int] = (),
                 allow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
