@@ -55,6 +55,8 @@ class TermsRow:
 
 def _json(value: Any) -> Any:
     """A JSON column's value: decoded by psycopg already, a string from sqlite3."""
+    if value == "[]":  # most tasks' tags: no parse
+        return []
     return json.loads(value) if isinstance(value, str | bytes) else value
 
 
