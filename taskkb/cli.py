@@ -15,6 +15,7 @@ from taskkb.errors import TaskKBError
 METHOD_CHOICE = click.Choice(["word", "sentence", "typed"])
 INDEX_CHOICE = click.Choice(["word", "sentence", "typed", "lexical"])
 DEFAULT_SEARCH = "hybrid"  # taskkb.kb.DEFAULT_SEARCH (not imported: the CLI starts fast)
+TASK_ID = click.IntRange(1, 2**63 - 1)  # ids: 1 to taskkb.store.summary.MAX_TASK_ID
 
 
 class _Group(click.Group):
@@ -197,7 +198,7 @@ class _NullBar:
 @cli.command()
 @click.argument("query_file", required=False, type=click.Path(dir_okay=False))
 @click.option("--tree", "tree_id", metavar="ID", help="Which <BehaviorTree> of QUERY_FILE.")
-@click.option("--id", "task_id", type=int, help="Query by a stored task's id.")
+@click.option("--id", "task_id", type=TASK_ID, help="Query by a stored task's id.")
 @click.option("--text", help="Query by free text, e.g. 'pick up the cup and pour water' "
                              "('-': read it from standard input).")
 @click.option("-k", "k", type=click.IntRange(min=1), default=10, show_default=True)
@@ -306,7 +307,7 @@ def init(ctx: click.Context) -> None:
 
 
 @cli.command()
-@click.argument("task_id", type=int)
+@click.argument("task_id", type=TASK_ID)
 @click.option("--xml", "as_xml", is_flag=True, help="Print the tree as BehaviorTree.CPP XML.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout.")
 @click.option("--source", "as_source", is_flag=True,
@@ -381,7 +382,7 @@ def list_tasks(ctx: click.Context, category: str | None, limit: int | None,
 
 
 @cli.command()
-@click.argument("task_ids", type=int, nargs=-1, required=True)
+@click.argument("task_ids", type=TASK_ID, nargs=-1, required=True)
 @click.pass_context
 def remove(ctx: click.Context, task_ids: tuple[int, ...]) -> None:
     """Delete stored tasks and their vectors.

@@ -46,8 +46,8 @@ def similar_by_id(
         return None
     try:
         return _answer(lookups, path, task_id, k, measure, method)
-    except (sqlite3.Error, ValueError, OSError):
-        return None
+    except (sqlite3.Error, ValueError, OSError, OverflowError):
+        return None  # (an id beyond SQLite's integers: the full path says so)
     finally:
         con.close()
 

@@ -258,6 +258,15 @@ def test_user_errors_are_one_line(db: Path, tmp_path: Path, args: list[str],
     assert len(result.output.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("args", [["similar", "--id", str(2**64)], ["show", str(2**63)],
+                                  ["remove", "3", str(2**63)]])
+def test_an_id_beyond_sqlites_integers_is_a_usage_error(db: Path, args: list[str]) -> None:
+    result = CliRunner().invoke(cli, ["--db", str(db), *args])
+    assert result.exit_code == 2, result.output
+    assert "is not in the range" in result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+
+
 def test_empty_knowledge_base_is_a_clear_error(tmp_path: Path) -> None:
     result = CliRunner().invoke(cli, ["--db", str(tmp_path / "e.sqlite"), "similar",
                                       "--text", "pick cup"])

@@ -94,6 +94,17 @@ def test_a_mistake_is_the_cli_s_one_line(db: Path) -> None:
     assert "99999" in fast.stderr and "Traceback" not in fast.stderr
 
 
+@pytest.mark.parametrize("task_id", ["99999999999999999999", "0"])
+def test_an_id_no_task_can_have_is_a_usage_error(db: Path, task_id: str) -> None:
+    """An id beyond SQLite's integers (or below 1) is refused by the command line, the same
+    from the launcher's fast path as from click's: no traceback from the driver."""
+    args = ["--db", str(db), "similar", "--id", task_id]
+    fast, full = _run("taskkb.launch", args), _run("taskkb.cli", args)
+    assert fast.returncode == full.returncode == 2
+    assert fast.stderr == full.stderr and "Traceback" not in fast.stderr
+    assert f"{task_id} is not in the range" in fast.stderr
+
+
 def test_answers_without_click_or_sqlalchemy(db: Path) -> None:
     code = ("import sys; from taskkb.launch import main; "
             f"sys.argv = ['taskkb', '--db', {str(db)!r}, 'similar', '--id', '5']; main(); "

@@ -21,7 +21,14 @@ from taskkb.lexical.files import (
     delta_path,
 )
 from taskkb.lexical.matrix import _empty_counts, term_matrix
-from taskkb.lexical.segments import _GlobalVocabulary, _held, _row_norms, _Segment, _View
+from taskkb.lexical.segments import (
+    _GlobalVocabulary,
+    _held,
+    _row_norms,
+    _Segment,
+    _tf,
+    _View,
+)
 
 
 @dataclass(frozen=True)
@@ -372,10 +379,13 @@ class LexicalIndex:
             cols = np.asarray(to_global[cols], dtype=np.int64)
             if bool(np.any(cols < 0)):
                 return None
+        counts = np.asarray(seg.counts, np.float32)[pos]
+        if not _row_checks_out(counts, np.asarray(seg.tf, np.float32)[pos],
+                               self._view.idf32[cols], float(v.norm[at])):
+            return None
         # The counts are whole numbers (weights of 1 to 4 times term counts): exact in
         # float32, so the same float64 values as the analysed terms' counts.
-        return self._query_vector(cols, np.asarray(seg.counts, np.float32)[pos]
-                                  .astype(np.float64))
+        return self._query_vector(cols, counts.astype(np.float64))
 
     def scores(self, q: QueryVector) -> np.ndarray:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
@@ -569,6 +579,20 @@ class LexicalIndex:
         index._view_cache = index._derive(norm=norm)
         main.norm = norm
         return index
+
+
+def _row_checks_out(counts: np.ndarray, tf: np.ndarray, idf32: np.ndarray, norm: float
+                    ) -> bool:
+    """Whether one row's postings, as read by row, are the row the index scores: positive
+    counts whose tf is the stored tf, and the stored norm of the row, to the bit (the same
+    products and the same sum in the same order as :func:`_row_norms`). A damaged count, a
+    row boundary moved or a position repeated in a saved file fails one of them."""
+    with np.errstate(all="ignore"):
+        if not (bool(np.all(counts > 0)) and np.array_equal(_tf(counts), tf)):
+            return False
+        w = np.multiply(tf, idf32, dtype=np.float32).astype(np.float64)
+        w *= w
+        return float(np.sqrt(np.cumsum(w)[-1])) == norm
 
 
 def _best_rows(s: np.ndarray, k: int) -> np.ndarray:

@@ -174,7 +174,8 @@ class _Segment:
             return None
         pos = np.asarray(order[lo:hi], dtype=np.int64)
         if len(pos) and (int(pos.min()) < 0 or int(pos.max()) >= len(self.rows)
-                         or not bool(np.all(np.asarray(self.rows)[pos] == row))):
+                         or not bool(np.all(np.asarray(self.rows)[pos] == row))
+                         or bool(np.any(np.diff(pos) <= 0))):  # column order, no repeat
             return None
         return pos
 

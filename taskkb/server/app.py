@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import Depends, FastAPI, Query, Request
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
@@ -34,6 +35,7 @@ from taskkb.server.metrics import Metrics
 from taskkb.server.security import Access, AuthError
 from taskkb.server.served import ServedKB, needs
 from taskkb.server.uploads import TooLarge, UploadLimits, is_archive, read_form, unpack
+from taskkb.store.summary import MAX_TASK_ID
 
 if TYPE_CHECKING:
     from taskkb.kb import KnowledgeBase
@@ -74,6 +76,10 @@ class ServerConfig:
 # -- request bodies ------------------------------------------------------------------------
 
 
+TaskId = Annotated[int, Field(ge=1, le=MAX_TASK_ID, description="A stored task's id.")]
+TaskIdPath = Annotated[int, PathParam(ge=1, le=MAX_TASK_ID, description="A stored task's id.")]
+
+
 class _Body(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -91,7 +97,7 @@ class SimilarBody(_Body):
     ``taskkb similar``."""
 
     text: str | None = None
-    id: int | None = None
+    id: TaskId | None = None
     source: str | None = None
     filename: str | None = None
     tree: str | None = None
@@ -106,9 +112,9 @@ class SimilarBody(_Body):
 class TransferBody(_Body):
     """``taskkb transfer``: a source (id or tree), where, and the new sub-tree."""
 
-    source: int | TreeSource
+    source: TaskId | TreeSource
     where: str = Field(description="A path of child indices (1/0) or a <SubTree> ID.")
-    new: int | TreeSource
+    new: TaskId | TreeSource
     method: DenseName = "word"
     k: int = Field(10, ge=1, le=MAX_K)
     factor: float | None = Field(None, gt=0)
@@ -123,7 +129,7 @@ class EmbedBody(TreeSource):
 class CompareBody(_Body):
     """``taskkb compare``: stored ids or trees (at least two in all)."""
 
-    ids: list[int] = Field(default_factory=list)
+    ids: list[TaskId] = Field(default_factory=list)
     sources: list[str | TreeSource] = Field(default_factory=list)
     method: DenseName = "word"
 
@@ -567,7 +573,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
                 "tasks": [{**views.summary_json(t), "tree_id": t.tree_id} for t in page]}
 
     @app.get("/api/tasks/{task_id}", tags=["tasks"], dependencies=[Read])
-    def show(task_id: int) -> dict[str, Any]:
+    def show(task_id: TaskIdPath) -> dict[str, Any]:
         """``taskkb show --json`` of a task, except that ``tree`` is the canonical tree
         (``{"format", "id", "root"}``: kind, id, name, ports, children) and its ID is
         ``tree_id``."""
@@ -580,7 +586,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
 
     @app.get("/api/tasks/{task_id}/source", tags=["tasks"], dependencies=[Read],
              response_class=Response)
-    def source(task_id: int) -> Response:
+    def source(task_id: TaskIdPath) -> Response:
         """The task as BehaviorTree.CPP XML (``taskkb show --xml``)."""
         from taskkb.formats import write_xml
 
@@ -643,7 +649,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         return await run_in_threadpool(run)
 
     @app.delete("/api/tasks/{task_id}", tags=["writes"], dependencies=[Write])
-    def remove(task_id: int) -> dict[str, Any]:
+    def remove(task_id: TaskIdPath) -> dict[str, Any]:
         """Delete a task and its vectors (``taskkb remove``)."""
         removed = served.write(lambda kb: kb.remove(task_id))
         if not removed:

@@ -6,6 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MAX_TASK_ID = 2**63 - 1
+"""The largest id a task can have (SQLite's largest integer): a larger one names no task,
+and the CLI and the server refuse it as such rather than pass it to the driver."""
+
 
 @dataclass(frozen=True, slots=True)
 class TaskSummary:
