@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_lexical import _main_file_layout, random_docs
 
 from taskkb.kb import KnowledgeBase
 from taskkb.lexical import LexicalIndex
-from tests.test_lexical import _main_file_layout, random_docs
 
 ROOT = Path(__file__).resolve().parents[1]
 
