@@ -179,3 +179,20 @@ def test_a_query_writes_nothing(tmp_path: Path, where: str) -> None:
     with pytest.raises(TaskKBError, match="no stored task has a 'typed' vector"):
         kb.search_vector(np.ones(kb.method("typed").identity.dim, np.float32), method="typed")
     assert kb.store.revision() == revision and kb.store.models() == models
+
+
+def test_an_id_no_task_can_have_is_an_unknown_id(kb: KnowledgeBase) -> None:
+    """Ids below 1 or beyond the store's id type (32-bit on PostgreSQL, 64-bit on SQLite)
+    are unknown ids, one clear error, not the driver's overflow from the database."""
+    store = kb.store
+    assert store.max_task_id == (2**31 - 1 if store.dialect == "postgresql" else 2**63 - 1)
+    for bad in (0, -1, store.max_task_id + 1, 2**70):
+        assert not store.holds_id(bad)
+        with pytest.raises(TaskKBError, match=f"no task with id {bad}"):
+            kb.get(bad)
+        for method in ("hybrid", "word", "lexical"):
+            with pytest.raises(TaskKBError, match=f"no task with id {bad}"):
+                kb.similar(bad, 3, method=method)
+        assert kb.remove(bad) is False
+        assert kb.remove_many([bad]) == []
+    assert store.holds_id(store.task_ids()[0])

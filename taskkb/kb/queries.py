@@ -50,6 +50,8 @@ class QueriesMixin:
 
         m = self.method(method)
         if isinstance(query, int):
+            if not self.store.holds_id(query):
+                self.get(query)  # no task can have this id: the user's mistake
             model_id = self._model_ids.get(method)
             with self.store.snapshot() as reader:
                 if model_id is None:  # read, not made: no vector of it is stored yet
@@ -121,6 +123,8 @@ class QueriesMixin:
             raise TaskKBError("k must be at least 1")
         if isinstance(query, str):
             query = _checked_text(query)
+        elif isinstance(query, int) and not self.store.holds_id(query):
+            self.get(query)  # no task can have this id: the user's mistake
         with self.store.pinned():  # one read transaction for the query's reads
             return self._similar(query, k, method, measure, category, explain, dense)
 
