@@ -357,9 +357,9 @@ class LexicalIndex:
 
     def task_query(self, task_id: int) -> QueryVector | None:
         """A stored task's terms as a query: the vector :meth:`query` makes of the terms
-        it was indexed with, from its row's postings (where each row's are is kept beside
-        them), without reading and analysing its tree again. None when the task is not
-        in the index (or its row does not check out)."""
+        it was indexed with, from its row's postings (the main file keeps where each row's
+        postings are), without reading and analysing its tree again. None when the task
+        is not in the index, or its row does not check out (:func:`_row_checks_out`)."""
         v = self._view
         at = int(np.searchsorted(v.ids, task_id))
         if at >= len(v.ids) or int(v.ids[at]) != task_id:
