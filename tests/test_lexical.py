@@ -612,35 +612,6 @@ def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str)
         LexicalIndex.load(path)
 
 
-@pytest.mark.parametrize("wrong", [10**6, -1, "another row's"])
-def test_a_damaged_row_position_gives_no_task_query(tmp_path: Path, wrong: object) -> None:
-    """A posting position of a row that is out of range, or another row's, is not read as
-    the task's terms (the caller analyses the task's stored tree instead)."""
-    docs = random_docs(60, 30)
-    index = LexicalIndex.build(docs)
-    path = tmp_path / "x.idx"
-    index.save(path)
-    raw = bytearray(path.read_bytes())
-    _, offsets = _main_file_layout(raw)
-    positions = np.frombuffer(bytes(raw[offsets["positions"]:offsets["positions"]
-                                        + 4 * index.postings]), "<i4")
-    starts = np.frombuffer(bytes(raw[offsets["starts"]:offsets["starts"]
-                                     + 8 * (len(index) + 1)]), "<i8")
-    # A position of row 1 put where row 0's first one is.
-    value = int(positions[starts[1]]) if wrong == "another row's" else wrong
-    at = offsets["positions"] + 4 * int(starts[0])
-    raw[at : at + 4] = np.array([value], "<i4").tobytes()
-    path.write_bytes(bytes(raw))
-    loaded = LexicalIndex.load(path)
-    first, second = (int(i) for i in loaded.ids[:2])
-    assert loaded.task_query(first) is None
-    undamaged = loaded.task_query(second)
-    expected = loaded.query(dict(docs)[second])
-    assert undamaged is not None
-    assert undamaged.columns.tolist() == expected.columns.tolist()
-    assert undamaged.weights.tolist() == expected.weights.tolist()
-
-
 def test_dense_columns_score_bit_for_bit_as_the_scatter() -> None:
     """After its first query a segment keeps its frequent terms' columns dense; the scores
     are the same floats as the scatter's, and the one-shot first query builds nothing."""

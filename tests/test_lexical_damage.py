@@ -22,6 +22,16 @@ from taskkb.lexical import LexicalIndex
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _by_row(raw: bytes, offsets: dict[str, int], index: LexicalIndex
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """A saved main file's row starts and posting positions (copies)."""
+    starts = np.frombuffer(bytes(raw[offsets["starts"]:offsets["starts"]
+                                     + 8 * (len(index) + 1)]), "<i8").copy()
+    positions = np.frombuffer(bytes(raw[offsets["positions"]:offsets["positions"]
+                                        + 4 * index.postings]), "<i4").copy()
+    return starts, positions
+
+
 def _saved(tmp_path: Path) -> tuple[dict[int, dict[str, float]], Path, bytearray,
                                     dict[str, int], np.ndarray, np.ndarray, LexicalIndex]:
     docs = random_docs(60, 30)
@@ -30,11 +40,28 @@ def _saved(tmp_path: Path) -> tuple[dict[int, dict[str, float]], Path, bytearray
     index.save(path)
     raw = bytearray(path.read_bytes())
     _, offsets = _main_file_layout(raw)
-    starts = np.frombuffer(bytes(raw[offsets["starts"]:offsets["starts"]
-                                     + 8 * (len(index) + 1)]), "<i8").copy()
-    positions = np.frombuffer(bytes(raw[offsets["positions"]:offsets["positions"]
-                                        + 4 * index.postings]), "<i4").copy()
+    starts, positions = _by_row(raw, offsets, index)
     return dict(docs), path, raw, offsets, starts, positions, index
+
+
+@pytest.mark.parametrize("wrong", [10**6, -1, "another row's"])
+def test_a_damaged_row_position_gives_no_task_query(tmp_path: Path, wrong: object) -> None:
+    """A posting position of a row that is out of range, or another row's, is not read as
+    the task's terms (the caller analyses the task's stored tree instead)."""
+    docs, path, raw, offsets, starts, positions, _ = _saved(tmp_path)
+    # A position of row 1 put where row 0's first one is.
+    value = int(positions[starts[1]]) if wrong == "another row's" else wrong
+    at = offsets["positions"] + 4 * int(starts[0])
+    raw[at : at + 4] = np.array([value], "<i4").tobytes()
+    path.write_bytes(bytes(raw))
+    loaded = LexicalIndex.load(path)
+    first, second = (int(i) for i in loaded.ids[:2])
+    assert loaded.task_query(first) is None
+    undamaged = loaded.task_query(second)
+    expected = loaded.query(docs[second])
+    assert undamaged is not None
+    assert undamaged.columns.tolist() == expected.columns.tolist()
+    assert undamaged.weights.tolist() == expected.weights.tolist()
 
 
 def _refused_or_right(path: Path, docs: dict[int, dict[str, float]]) -> None:
@@ -110,10 +137,7 @@ def test_a_knowledge_base_does_not_answer_from_a_damaged_count(tmp_path: Path) -
 
     raw = bytearray(path.read_bytes())
     _, offsets = _main_file_layout(raw)
-    starts = np.frombuffer(bytes(raw[offsets["starts"]:offsets["starts"]
-                                     + 8 * (len(lexical) + 1)]), "<i8")
-    positions = np.frombuffer(bytes(raw[offsets["positions"]:offsets["positions"]
-                                        + 4 * lexical.postings]), "<i4")
+    starts, positions = _by_row(raw, offsets, lexical)
     row = int(np.searchsorted(lexical.ids, task))
     p = int(positions[starts[row]])
     raw[offsets["counts"] + 4 * p:offsets["counts"] + 4 * p + 4] = \
