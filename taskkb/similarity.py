@@ -12,8 +12,12 @@ similarity 1.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:  # numpy.typing costs a query's start a few ms
+    from numpy.typing import ArrayLike, NDArray
 
 
 def cosine_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
