@@ -37,6 +37,11 @@ threads), for that long per method, ids drawn from 1 to the largest stored id
 (``bench/similar_by_id.lua``; an id that is not stored counts as failed): what the server
 does when the clients' Python does not share the 2 cores with it.
 
+``--series ROUNDS``: instead of the phases above, one-connection ``wrk`` reads (by id, each
+method, ``--series-seconds`` each) ``ROUNDS`` times, the machine's speed
+(``bench/machine_speed.py``) measured before each round: how the latency of one client
+follows the load the machine's other tenants put on it.
+
 The knowledge base is changed by phase 3 (it grows by the ingested trees): run it on a copy.
 Prints markdown tables, the machine's speed (``bench/machine_speed.py``) before and after,
 and the load average.
@@ -434,6 +439,23 @@ def wrk_phase(url: str, pid: int, clients: int, method: str, seconds: float,
             f"{ms('50'):.2f} | {ms('99'):.2f} | {rate:.0f} | {failed} | {per} |")
 
 
+def series(url: str, pid: int, args: argparse.Namespace, methods: list[str],
+           max_id: int) -> None:
+    """``--series``: rounds of one-connection reads per method, each after the machine's
+    speed."""
+    for method in methods:  # warm
+        if wrk_phase(url, pid, 1, method, 2, max_id) is None:
+            print("(wrk is not on PATH: --series needs it)")
+            return
+    print("| round | machine loop s | " + HEADER.split("\n")[0].lstrip("| "))
+    print("|---|---|---|---|---|---|---|---|---|")
+    for n in range(1, args.series + 1):
+        loop = loop_seconds()
+        for method in methods:
+            row = wrk_phase(url, pid, 1, method, args.series_seconds, max_id)
+            print(f"| {n} | {loop:.2f} {row}", flush=True)
+
+
 def variants(args: argparse.Namespace, methods: list[str]) -> None:
     """Phase 1 against every ``--variant`` at once, requests alternated between them, for
     ``--rounds`` rounds (req/s there is each server's share of the run)."""
@@ -479,6 +501,9 @@ def main() -> int:
                     metavar="NAME[:http=..,loop=..,src=DIR]",
                     help="phase 1 only, once per variant and round (see the module doc)")
     ap.add_argument("--rounds", type=int, default=2, help="with --variant: A B A B ...")
+    ap.add_argument("--series", type=int, default=0, metavar="ROUNDS",
+                    help="only one-connection wrk reads, ROUNDS times (see the module doc)")
+    ap.add_argument("--series-seconds", type=float, default=8.0)
     ap.add_argument("--wrk", type=float, default=0.0, metavar="SECONDS",
                     help="by-id reads from wrk too, this long per method and client count")
     args = ap.parse_args()
@@ -495,6 +520,9 @@ def main() -> int:
     proc, url = start_server(args.db, args.workers)
     try:
         ids = stored_ids(url)
+        if args.series:
+            series(url, proc.pid, args, methods, max(ids))
+            return 0
         print(HEADER)
         reads(url, proc.pid, args, ids, methods)
         if args.wrk > 0:
