@@ -24,11 +24,11 @@ processes (the uvicorn process and its workers, from ``/proc/PID/stat``) over th
 divided by its requests. On a shared, loaded machine that is steadier than the latencies,
 which count every wait; the clients' own CPU (this process) is not in it.
 
-``--variant NAME[:http=h11|httptools,loop=asyncio|uvloop,src=DIR]`` (repeatable) runs phase 1
-against one server per variant, all at once, each client asking them in turn (A B A B ...,
-the same query to each), ``--rounds`` times:
-``http``/``loop`` are uvicorn's options, ``src`` a checkout whose ``taskkb`` the server
-imports (``PYTHONPATH``), to compare two versions of the server in one run. Without
+``--variant NAME[:http=h11|httptools,loop=asyncio|uvloop,src=DIR,workers=N]`` (repeatable)
+runs phase 1 against one server per variant, all at once, each client asking them in turn
+(A B A B ..., the same query to each), ``--rounds`` times: ``http``/``loop`` are uvicorn's
+options, ``workers`` the variant's ``--workers``, ``src`` a checkout whose ``taskkb`` the
+server imports (``PYTHONPATH``), to compare two versions of the server in one run. Without
 ``--variant``, one ``taskkb serve`` as a user starts it.
 
 ``--wrk SECONDS``: phase 1's by-id reads once more with ``wrk`` (a C load generator, Debian's
@@ -151,10 +151,10 @@ else:
 
 
 def parse_variant(spec: str) -> tuple[str, dict[str, str]]:
-    """``NAME[:key=value,...]`` (keys: http, loop, src)."""
+    """``NAME[:key=value,...]`` (keys: http, loop, src, workers)."""
     name, _, rest = spec.partition(":")
     opts = dict(kv.split("=", 1) for kv in rest.split(",") if kv)
-    unknown = set(opts) - {"http", "loop", "src"}
+    unknown = set(opts) - {"http", "loop", "src", "workers"}
     if unknown:
         raise SystemExit(f"--variant {spec}: unknown key(s) {', '.join(sorted(unknown))}")
     return name, opts
@@ -168,7 +168,8 @@ def start_server(db: str, workers: int = 1, variant: dict[str, str] | None = Non
         if "src" in variant:
             env["PYTHONPATH"] = os.pathsep.join(
                 [variant["src"], *filter(None, [os.environ.get("PYTHONPATH")])])
-        cmd = [sys.executable, "-c", VARIANT_SERVER, db, str(port), str(workers),
+        cmd = [sys.executable, "-c", VARIANT_SERVER, db, str(port),
+               variant.get("workers", str(workers)),
                variant.get("http", "auto"), variant.get("loop", "auto")]
     else:
         cmd = [sys.executable, "-m", "taskkb.cli", "--db", db, "serve", "--port", str(port),
@@ -498,7 +499,7 @@ def main() -> int:
     ap.add_argument("--ingest-trees", type=int, default=10_000)
     ap.add_argument("--per-request", type=int, default=100)
     ap.add_argument("--variant", action="append", default=[],
-                    metavar="NAME[:http=..,loop=..,src=DIR]",
+                    metavar="NAME[:http=..,loop=..,src=DIR,workers=N]",
                     help="phase 1 only, once per variant and round (see the module doc)")
     ap.add_argument("--rounds", type=int, default=2, help="with --variant: A B A B ...")
     ap.add_argument("--series", type=int, default=0, metavar="ROUNDS",
