@@ -21,6 +21,7 @@ cache is plain JSON and is never unpickled.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -122,8 +123,6 @@ def _write_cache(path: Path, entries: dict[str, dict[str, Any]]) -> None:
 
 
 def _hash_file(path: Path) -> str:
-    import hashlib  # here, not at the top: its OpenSSL start costs a cached query ~5 ms
-
     with open(path, "rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 
@@ -171,8 +170,6 @@ def manifest_checksum(named_files: Sequence[tuple[str, str | os.PathLike[str]]])
     if len(named_files) == 1:
         return digests[0]
     manifest = "".join(f"{d}  {name}\n" for (name, _), d in zip(named_files, digests, strict=True))
-    import hashlib
-
     return hashlib.sha256(manifest.encode("utf-8")).hexdigest()
 
 
