@@ -195,4 +195,10 @@ def test_an_id_no_task_can_have_is_an_unknown_id(kb: KnowledgeBase) -> None:
                 kb.similar(bad, 3, method=method)
         assert kb.remove(bad) is False
         assert kb.remove_many([bad]) == []
+        # The store itself leaves such an id out of its reads and removals by id.
+        good = store.task_ids()[0]
+        assert store.get_task(bad) is None
+        assert [t.id for t in store.get_tasks([bad, good])] == [good]
+        assert [t.id for t in store.get_task_summaries([bad, good])] == [good]
+        assert store.remove_tasks([bad]) == []
     assert store.holds_id(store.task_ids()[0])

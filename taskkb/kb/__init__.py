@@ -419,18 +419,18 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
 
     def remove(self, task_id: int) -> bool:
         """Delete a task (its vectors go with it); False when there was none."""
-        return self.store.holds_id(task_id) and self.store.remove_task(task_id)
+        return self.store.remove_task(task_id)
 
     def remove_many(self, task_ids: Iterable[int]) -> list[int]:
         """Delete tasks in one transaction, all or nothing (a process killed in the middle
         removed none of them); returns the ids that were there."""
-        return self.store.remove_tasks([i for i in task_ids if self.store.holds_id(i)])
+        return self.store.remove_tasks(list(task_ids))
 
     # -- reading -----------------------------------------------------------------------
 
     def get(self, task_id: int) -> StoredTask:
         """A stored task by id; an unknown id is the user's mistake."""
-        task = self.store.get_task(task_id) if self.store.holds_id(task_id) else None
+        task = self.store.get_task(task_id)
         if task is None:
             raise TaskKBError(f"no task with id {task_id} in {self.store!r}")
         return task

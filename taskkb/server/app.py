@@ -356,7 +356,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
     Write = Depends(writer)
 
     def known(kb: KnowledgeBase, task_id: int) -> None:
-        if not (kb.store.holds_id(task_id) and kb.store.get_task_summaries([task_id])):
+        if not kb.store.get_task_summaries([task_id]):
             raise NotFound(f"no task with id {task_id}")
 
     # -- pages and docs --
@@ -577,8 +577,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         """``taskkb show --json`` of a task, except that ``tree`` is the canonical tree
         (``{"format", "id", "root"}``: kind, id, name, ports, children) and its ID is
         ``tree_id``."""
-        task = served.plain(lambda kb: kb.store.get_task(task_id)
-                            if kb.store.holds_id(task_id) else None)
+        task = served.plain(lambda kb: kb.store.get_task(task_id))
         if task is None:
             raise NotFound(f"no task with id {task_id}")
         tree = task.tree()
@@ -591,8 +590,7 @@ def create_app(config: ServerConfig | None = None, *, served: ServedKB | None = 
         """The task as BehaviorTree.CPP XML (``taskkb show --xml``)."""
         from taskkb.formats import write_xml
 
-        task = served.plain(lambda kb: kb.store.get_task(task_id)
-                            if kb.store.holds_id(task_id) else None)
+        task = served.plain(lambda kb: kb.store.get_task(task_id))
         if task is None:
             raise NotFound(f"no task with id {task_id}")
         return Response(write_xml(task.tree()), media_type="text/xml")

@@ -55,7 +55,7 @@ from taskkb.store.schema import (
     tasks,
 )
 from taskkb.store.sql import _memoized as _memoized
-from taskkb.store.summary import MAX_TASK_ID
+from taskkb.store.summary import max_task_id
 from taskkb.store.writes import Transaction
 
 if TYPE_CHECKING:
@@ -181,11 +181,12 @@ class Store:
     def max_task_id(self) -> int:
         """The largest id a task can have here: ids are 32-bit on PostgreSQL (``SERIAL``),
         64-bit on SQLite; a larger one names no task (and the driver refuses it)."""
-        return 2**31 - 1 if self.dialect == "postgresql" else MAX_TASK_ID
+        return max_task_id(self.dialect)
 
     def holds_id(self, task_id: int) -> bool:
         """Whether ``task_id`` is an id a task can have in this store (1 to
-        :attr:`max_task_id`), so that it may be sent to the database at all."""
+        :attr:`max_task_id`), so that it may be sent to the database at all (the reads and
+        removals by id leave any other out themselves)."""
         return 1 <= task_id <= self.max_task_id
 
     @property

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
@@ -30,6 +30,7 @@ from taskkb.store.schema import (
     tasks,
 )
 from taskkb.store.sql import _aware, _chunks, _in
+from taskkb.store.summary import max_task_id
 
 if TYPE_CHECKING:
     import numpy as np
@@ -104,6 +105,7 @@ class Reader:
         self._conn = conn
         self.lookups = Lookups.over(conn)
         """The small reads of a query, as the light path runs them (one SQL text each)."""
+        self._max_id = max_task_id(conn.dialect.name)
         self.stable = False
         """True for a read-only snapshot (:meth:`Store.pinned`): its revision is read once."""
         self._revision: int | None = None
@@ -125,14 +127,16 @@ class Reader:
         return int(self._conn.execute(sa.select(sa.func.count()).select_from(tasks)).scalar_one())
 
     def get_task(self, task_id: int) -> StoredTask | None:
-        """One task by id, or None."""
+        """One task by id, or None (also for an id no task can have here)."""
+        if not 1 <= task_id <= self._max_id:
+            return None
         row = self._conn.execute(_select_tasks().where(tasks.c.id == task_id)).first()
         return _task(row) if row is not None else None
 
     def get_tasks(self, task_ids: Sequence[int]) -> list[StoredTask]:
         """Tasks by id, in the order asked; unknown ids are left out."""
         found: dict[int, StoredTask] = {}
-        unique = list(dict.fromkeys(int(i) for i in task_ids))
+        unique = self._storable(task_ids)
         for chunk in _chunks(unique):
             q = _select_tasks().where(_in(self._conn, tasks.c.id, chunk))
             found.update((r.id, _task(r)) for r in self._conn.execute(q))
@@ -141,7 +145,12 @@ class Reader:
     def get_task_summaries(self, task_ids: Sequence[int]) -> list[TaskSummary]:
         """What a result prints (id, tree ID, category, source), in the order asked;
         unknown ids are left out. No tree or source text is fetched."""
-        return self.lookups.summaries_in_order(task_ids)
+        return self.lookups.summaries_in_order(self._storable(task_ids))
+
+    def _storable(self, task_ids: Iterable[int]) -> list[int]:
+        """The distinct ids, in order, that a task can have here (1 to the id type's
+        largest): any other names no task, and is not sent to the database."""
+        return [i for i in dict.fromkeys(int(i) for i in task_ids) if 1 <= i <= self._max_id]
 
     def terms_row(self, task_id: int) -> TermsRow | None:
         """What a task's lexical terms are read from (no dates, tags or hash), or None."""

@@ -11,6 +11,12 @@ MAX_TASK_ID = 2**63 - 1
 and the CLI and the server refuse it as such rather than pass it to the driver."""
 
 
+def max_task_id(dialect: str) -> int:
+    """The largest id a task can have in a database of ``dialect``: 32-bit on PostgreSQL
+    (``SERIAL``), 64-bit on SQLite."""
+    return 2**31 - 1 if dialect == "postgresql" else MAX_TASK_ID
+
+
 @dataclass(frozen=True, slots=True)
 class TaskSummary:
     """The light form of a stored task: what a result or a listing shows (no tree, no

@@ -517,9 +517,9 @@ class Transaction(Reader):
 
     def remove_tasks(self, task_ids: Sequence[int]) -> list[int]:
         """Delete tasks (their vectors, references and file keys go with them); returns the
-        ids that were there."""
+        ids that were there (an id no task can have here is not)."""
         gone: list[int] = []
-        unique = list(dict.fromkeys(int(i) for i in task_ids))
+        unique = self._storable(task_ids)
         t = tasks.c
         for chunk in _chunks(unique):
             q = sa.delete(tasks).where(_in(self._conn, t.id, chunk)).returning(t.id, t.source_id)
