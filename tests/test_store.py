@@ -33,6 +33,8 @@ from taskkb.store import (
     EmbeddingRow,
     Store,
     TaskRecord,
+    UpgradeResult,
+    alembic_config,
     metadata,
     migrations_dir,
     open_store,
@@ -142,16 +144,90 @@ def test_first_use_creates_the_schema(db_url: str) -> None:
     s.close()
 
 
+def _migrate_with_alembic(url: str) -> None:
+    """Every migration in turn, from an empty database (what a new database skips)."""
+    from alembic import command
+
+    engine = sa.create_engine(url)
+    try:
+        with engine.begin() as conn:
+            command.upgrade(alembic_config(conn), "head")
+    finally:
+        engine.dispose()
+
+
+def _schema_of(url: str) -> dict[str, Any]:
+    """Everything the inspector says of each table, and the seed rows."""
+    engine = sa.create_engine(url)
+    try:
+        insp = sa.inspect(engine)
+        out: dict[str, Any] = {}
+        for table in sorted(insp.get_table_names()):
+            out[table] = {
+                "columns": [(c["name"], str(c["type"]), c["nullable"], c.get("default"))
+                            for c in insp.get_columns(table)],
+                "pk": insp.get_pk_constraint(table),
+                "fks": sorted(insp.get_foreign_keys(table), key=repr),
+                "indexes": sorted(insp.get_indexes(table), key=lambda i: i["name"] or ""),
+                "unique": sorted(insp.get_unique_constraints(table), key=repr),
+                "checks": sorted((c["name"], " ".join(c["sqltext"].split()))
+                                 for c in insp.get_check_constraints(table)),
+            }
+        with engine.connect() as conn:
+            out["rows"] = (conn.exec_driver_sql("SELECT id, revision FROM meta").all(),
+                           conn.exec_driver_sql("SELECT version_num FROM alembic_version").all())
+            if engine.dialect.name == "sqlite":  # ids never reused: AUTOINCREMENT tables
+                out["autoincrement"] = sorted(
+                    name for name, sql in conn.exec_driver_sql(
+                        "SELECT name, sql FROM sqlite_master WHERE type = 'table'")
+                    if "AUTOINCREMENT" in sql.upper())
+        return out
+    finally:
+        engine.dispose()
+
+
 def test_migrations_build_exactly_the_models(db_url: str) -> None:
     """Alembic's autogenerate finds nothing to change: migration == taskkb.store.metadata."""
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
 
-    open_store(db_url).close()
+    _migrate_with_alembic(db_url)
     engine = sa.create_engine(db_url)
     with engine.connect() as conn:
         ctx = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(ctx, metadata) == []
+    engine.dispose()
+
+
+def test_a_new_database_gets_the_schema_the_migrations_build(db_url: str) -> None:
+    """A database with no tables is made from the models at once (no Alembic run); what
+    that makes is what running every migration from 0001 makes, constraint by constraint."""
+    assert upgrade(db_url) == UpgradeResult(None, SCHEMA_HEAD)
+    made = _schema_of(db_url)
+    assert made["autoincrement" if "autoincrement" in made else "rows"]
+    engine = sa.create_engine(db_url)
+    with engine.begin() as conn:
+        metadata.drop_all(conn)
+        conn.exec_driver_sql("DROP TABLE alembic_version")
+        assert sa.inspect(conn).get_table_names() == []
+    engine.dispose()
+    _migrate_with_alembic(db_url)
+    migrated = _schema_of(db_url)
+    assert set(made) - {"rows", "autoincrement"} == TABLES | {"alembic_version"}
+    assert made == migrated
+
+
+def test_a_database_with_other_tables_is_not_taken_for_a_new_one(db_url: str) -> None:
+    """Tables but no schema version: not ours, so not silently filled in (Alembic's first
+    migration runs, and fails on the table it finds there)."""
+    engine = sa.create_engine(db_url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TABLE tasks (x INTEGER)")
+    engine.dispose()
+    with pytest.raises(TaskKBError):
+        open_store(db_url)
+    engine = sa.create_engine(db_url)
+    assert sa.inspect(engine).get_table_names() == ["tasks"]
     engine.dispose()
 
 

@@ -14,7 +14,7 @@ from sqlalchemy.engine import Connection, Engine
 from taskkb.errors import TaskKBError
 from taskkb.location import DB_ENV, default_db_path
 from taskkb.store.records import UpgradeResult
-from taskkb.store.schema import SCHEMA_HEAD
+from taskkb.store.schema import SCHEMA_HEAD, meta, metadata
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 """How long a SQLite writer waits for another process's write to finish."""
@@ -190,15 +190,29 @@ def _wrap_db_error(exc: sa.exc.SQLAlchemyError, url: str) -> TaskKBError:
     return TaskKBError(f"cannot open database {display_url(url)}: {text[:300]}")
 
 
-def _migrate(engine: Engine, url: str) -> UpgradeResult:
-    """Upgrade to head under the writer lock; refuse a schema newer than the code."""
-    from alembic import command
-    from alembic.script import ScriptDirectory
-    from alembic.util.exc import CommandError
+version_table = sa.Table(
+    "alembic_version",
+    sa.MetaData(),
+    sa.Column("version_num", sa.String(32), nullable=False),
+    sa.PrimaryKeyConstraint("version_num", name="alembic_version_pkc"),
+)
+"""Alembic's version table, as Alembic creates it (for :func:`_create_at_head`)."""
 
-    cfg = alembic_config()
-    script = ScriptDirectory.from_config(cfg)
-    head = script.get_current_head()
+
+def _create_at_head(conn: Connection) -> None:
+    """A database with no tables: the newest schema made from the models at once, and
+    stamped with its revision, as the migrations would leave it (a test compares the two).
+    Saves importing Alembic and running every migration in turn on each new database."""
+    metadata.create_all(conn)
+    conn.execute(meta.insert(), {"id": 1, "revision": 0})
+    version_table.create(conn)
+    conn.execute(version_table.insert(), {"version_num": SCHEMA_HEAD})
+
+
+def _migrate(engine: Engine, url: str) -> UpgradeResult:
+    """Upgrade to head under the writer lock; refuse a schema newer than the code. A
+    database without any table is created from the models (:func:`_create_at_head`)."""
+    head = SCHEMA_HEAD
     with engine.execution_options(**{_WRITE: True}).connect() as conn:
         sqlite = conn.dialect.name == "sqlite"
         if sqlite:  # batch migrations copy tables: no cascades meanwhile (not settable in a tx)
@@ -210,23 +224,40 @@ def _migrate(engine: Engine, url: str) -> UpgradeResult:
                         sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK}
                     )
                 before = _schema_version(conn)
-                if before is not None:
-                    try:
-                        script.get_revision(before)
-                    except CommandError:
-                        raise TaskKBError(
-                            f"database {display_url(url)} has schema revision {before!r}, newer"
-                            f" than this taskkb (which knows up to {head!r}): upgrade taskkb"
-                        ) from None
-                if before != head:
-                    cfg.attributes["connection"] = conn
-                    command.upgrade(cfg, "head")
-                    if sqlite and conn.exec_driver_sql("PRAGMA foreign_key_check").first():
-                        raise TaskKBError("the migration left rows breaking foreign keys")
+                if before is None and not sa.inspect(conn).get_table_names():
+                    _create_at_head(conn)
+                    return UpgradeResult(None, head)
+                head = _alembic_upgrade(conn, url, before)
+                checked = before != head and sqlite
+                if checked and conn.exec_driver_sql("PRAGMA foreign_key_check").first():
+                    raise TaskKBError("the migration left rows breaking foreign keys")
         finally:
             if sqlite:
                 conn.connection.driver_connection.execute("PRAGMA foreign_keys = ON")
-    return UpgradeResult(before, head or "")
+    return UpgradeResult(before, head)
+
+
+def _alembic_upgrade(conn: Connection, url: str, before: str | None) -> str:
+    """Run Alembic's migrations from ``before`` to head on ``conn``; the head's revision."""
+    from alembic import command
+    from alembic.script import ScriptDirectory
+    from alembic.util.exc import CommandError
+
+    cfg = alembic_config()
+    script = ScriptDirectory.from_config(cfg)
+    head = script.get_current_head() or ""
+    if before is not None:
+        try:
+            script.get_revision(before)
+        except CommandError:
+            raise TaskKBError(
+                f"database {display_url(url)} has schema revision {before!r}, newer"
+                f" than this taskkb (which knows up to {head!r}): upgrade taskkb"
+            ) from None
+    if before != head:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "head")
+    return head
 
 
 def _ensure_schema(engine: Engine, url: str, migrate: bool) -> None:

@@ -108,12 +108,14 @@ tasks = Table(
     Column("category", String, nullable=True),
     Column("tags", JSON, nullable=False),
     Column("meta", JSON, nullable=False),
-    Column("tree_json", LargeBinary, nullable=False),
-    Column("source_id", Integer, ForeignKey("sources.id"), nullable=True),
     Column("content_hash", HexDigest(), nullable=False),
     Column("from_stdin", Boolean, nullable=False),
     Column("created_at", DateTime(timezone=True), nullable=False),
     Column("updated_at", DateTime(timezone=True), nullable=False),
+    # In the order migration 0002 left them (it added these two): a new database's rows are
+    # laid out as an upgraded one's.
+    Column("tree_json", LargeBinary, nullable=False),
+    Column("source_id", Integer, ForeignKey("sources.id"), nullable=True),
     UniqueConstraint("content_hash"),
     Index(None, "tree_id"),
     Index(None, "category"),
