@@ -1,9 +1,10 @@
 """Preparing input files for the store, in worker processes when there are many.
 
 Preparing is everything an ingest needs from a file that does not depend on what the
-knowledge base holds: reading and parsing the file; and for each of its trees, the canonical
-JSON, the SHA-256 of that JSON, the sub-tree IDs the tree uses, and its vector under each
-method. This is the CPU-heavy part of an ingest. The main process keeps only what needs the
+knowledge base holds: reading and parsing the file, and its text hashed and compressed as the
+store keeps it; and for each of its trees, the canonical JSON (and compressed), the SHA-256 of
+that JSON, the sub-tree IDs the tree uses, and its vector under each method. This is the
+CPU-heavy part of an ingest. The main process keeps only what needs the
 database: deduplication, linking sub-trees across files, the writes.
 
 With ``jobs`` workers, chunks of files are prepared in forked worker processes while the
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from taskkb.errors import TaskKBError
+from taskkb.store.packing import PackedText, pack_utf8
 from taskkb.tree import Kind, Tree
 
 if TYPE_CHECKING:
@@ -61,8 +63,9 @@ class PreparedTree:
     """One tree, ready for the store.
 
     ``refs`` maps each ``SubTree`` ID the tree uses to whether every use is linked;
-    ``vectors`` maps a method's name to the tree's float32 vector as bytes. ``tree`` is kept
-    when prepared in this process, and rebuilt from ``canonical_json`` on demand otherwise.
+    ``vectors`` maps a method's name to the tree's float32 vector as bytes; ``packed_json``
+    is the canonical JSON as the store keeps it (compressed). ``tree`` is kept when prepared
+    in this process, and rebuilt from ``canonical_json`` on demand otherwise.
     """
 
     tree_id: str
@@ -70,12 +73,13 @@ class PreparedTree:
     content_hash: str
     refs: dict[str, bool]
     vectors: dict[str, bytes]
+    packed_json: bytes
     tree: Tree | None = None
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         # Plain fields to and from a worker (the default for a slots class is slower).
         return PreparedTree, (self.tree_id, self.canonical_json, self.content_hash, self.refs,
-                              self.vectors, self.tree)
+                              self.vectors, self.packed_json, self.tree)
 
     @property
     def unresolved(self) -> set[str]:
@@ -91,7 +95,8 @@ class PreparedTree:
 
 @dataclass(slots=True)
 class PreparedFile:
-    """One input file as prepared: its trees, or why it was rejected."""
+    """One input file as prepared: its trees, or why it was rejected. ``packed`` is its
+    text hashed and compressed for the store, once it has trees to store."""
 
     name: str
     has_path: bool
@@ -100,10 +105,11 @@ class PreparedFile:
     format: str = ""
     text: str | None = None
     error: str | None = None
+    packed: PackedText | None = None
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return PreparedFile, (self.name, self.has_path, self.trees, self.main_tree_id,
-                              self.format, self.text, self.error)
+                              self.format, self.text, self.error, self.packed)
 
 
 @dataclass(slots=True)
@@ -177,12 +183,14 @@ def prepare_trees(
     sha256 = hashlib.sha256
     for i, tree in enumerate(trees):
         canonical = tree.canonical_json()
+        raw = canonical.encode("utf-8")
         out.append(PreparedTree(
             tree.id,
             canonical,
-            sha256(canonical.encode("utf-8")).hexdigest(),
+            sha256(raw).hexdigest(),
             ref_map(tree) if may_refer is None or may_refer[i] else {},
             {name: rows[i] for name, rows in vectors.items()},
+            pack_utf8(raw),
             tree if keep_trees else None,
         ))
     return out, models
@@ -210,6 +218,8 @@ def prepare_sources(
     for got, n in zip(files, counts, strict=True):
         got.trees = prepared[start : start + n]
         start += n
+        if n and got.text is not None:
+            got.packed = PackedText.of(got.text)
     return PreparedChunk(files, models)
 
 

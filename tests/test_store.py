@@ -294,6 +294,40 @@ def test_record_from_tree_round_trips(store: Store) -> None:
     assert got.created_at.tzinfo is not None and got.created_at == got.updated_at
 
 
+def test_records_packed_by_the_caller_store_what_plain_ones_do(db_url: str) -> None:
+    """An ingest's workers hash and compress the texts (``packed_json``, ``packed_source``);
+    the rows are byte for byte those the store makes from the plain texts, on both backends:
+    the same compressed JSON, one shared source row per text, the same hashes and sizes."""
+    import dataclasses
+    import hashlib
+
+    from taskkb.store.packing import PackedText, pack, unpack
+
+    text = "<root>\u00e9 the file's text, shared by its two trees</root>"
+    shared = PackedText.of(text)
+    assert shared.hash == hashlib.sha256(text.encode("utf-8")).hexdigest()
+    assert shared.size == len(text.encode("utf-8")) and unpack(shared.data) == text
+    plain = [TaskRecord.from_tree(tree(n, "Pick", n), "f.xml", source_xml=text)
+             for n in ("A", "B")]
+    packed = [dataclasses.replace(r, packed_json=pack(r.canonical_json), packed_source=shared)
+              for r in plain]
+    query = ("SELECT t.tree_id, t.tree_json, t.content_hash, s.hash, s.size, s.data "
+             "FROM tasks t JOIN sources s ON s.id = t.source_id ORDER BY t.id")
+    rows = []
+    for recs in (plain, packed):
+        s = open_store(db_url)
+        with s.transaction() as tx:
+            tx.remove_tasks(s.task_ids())
+            tx.add_tasks(recs)
+        with s.engine.connect() as conn:
+            rows.append([tuple(bytes(v) if isinstance(v, memoryview) else v for v in r)
+                         for r in conn.exec_driver_sql(query)])
+            assert conn.exec_driver_sql("SELECT count(*) FROM sources").scalar_one() == 1
+        s.close()
+    assert len(rows[0]) == 2 and rows[0] == rows[1]
+    assert unpack(rows[1][0][1]) == plain[0].canonical_json
+
+
 def test_dedup_by_content(store: Store) -> None:
     a = record("a.xml", "T", "Pick", "Place")
     same_elsewhere = TaskRecord.from_tree(tree("T", "Pick", "Place"), "b.xml")

@@ -174,7 +174,7 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         prepared, models = prepare_trees([t for t, _, _ in items], self._method_map(methods))
         tags = tuple(tags)
         pending = [
-            _Pending(p, models, source, text, category, tags,
+            _Pending(p, models, source, text, None, category, tags,
                      dict(metas[i]) if metas is not None else {})
             for i, (p, (_, source, text)) in enumerate(zip(prepared, items, strict=True))
         ]
@@ -249,8 +249,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                     file_tags = tags or tuple((label or {}).get("tags", ()))
                     for tree in got.trees:
                         meta = {"main": tree.tree_id == got.main_tree_id, "format": got.format}
-                        pending.append(_Pending(tree, models, got.name, got.text, cat,
-                                                file_tags, meta))
+                        pending.append(_Pending(tree, models, got.name, got.text,
+                                                got.packed, cat, file_tags, meta))
                     if got.has_path:
                         prune[got.name] = {t.tree_id for t in got.trees}
                 if pending or prune:
@@ -316,7 +316,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         self._link_batch(tx, pending, methods)
         records = [
             TaskRecord(p.prepared.tree_id, p.source, p.prepared.canonical_json,
-                       p.prepared.content_hash, p.source_xml, p.category, p.tags, p.meta)
+                       p.prepared.content_hash, p.source_xml, p.category, p.tags, p.meta,
+                       p.prepared.packed_json, p.packed_source)
             for p in pending
         ]
         outcomes = tx.add_tasks(records)

@@ -12,6 +12,7 @@ if TYPE_CHECKING:
 
     from taskkb.encoders.identity import ModelIdentity
     from taskkb.ingestion import PreparedTree
+    from taskkb.store.packing import PackedText
 
 SEARCH_METHODS = ("hybrid", "lexical", "word", "sentence", "typed")
 """What ``similar`` accepts: the paper's dense methods, the lexical index, or both fused."""
@@ -52,6 +53,7 @@ class _Pending:
     models: Mapping[str, ModelIdentity]  # the model of each of ``prepared``'s vectors
     source: str
     source_xml: str | None
+    packed_source: PackedText | None  # source_xml as the store keeps it
     category: str | None
     tags: tuple[str, ...]
     meta: dict[str, Any]

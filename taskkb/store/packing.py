@@ -9,6 +9,7 @@ no limit guess; a row that does not unpack is reported as a corrupt store, never
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 
 from taskkb.errors import TaskKBError
 
@@ -29,6 +30,29 @@ def _codecs():
 def pack(text: str) -> bytes:
     """``text`` compressed, as stored."""
     return _codecs()[0].compress(text.encode("utf-8"))
+
+
+def pack_utf8(raw: bytes) -> bytes:
+    """:func:`pack` of the text whose UTF-8 bytes are ``raw`` (when they are at hand)."""
+    return _codecs()[0].compress(raw)
+
+
+@dataclass(frozen=True, slots=True)
+class PackedText:
+    """A source text with its content address, size and stored form, made where the text
+    is read (an ingest's worker processes) rather than by the process that writes."""
+
+    text: str
+    hash: str  # text_hash(text)
+    size: int  # bytes of its UTF-8
+    data: bytes  # pack(text)
+
+    @classmethod
+    def of(cls, text: str) -> PackedText:
+        import hashlib
+
+        raw = text.encode("utf-8")
+        return cls(text, hashlib.sha256(raw).hexdigest(), len(raw), pack_utf8(raw))
 
 
 def unpack(data: bytes | memoryview) -> str:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
+from taskkb.store.packing import PackedText
 from taskkb.store.summary import TaskSummary as TaskSummary  # re-exported with the others
 
 if TYPE_CHECKING:
@@ -45,6 +46,9 @@ class TaskRecord:
         content_hash: :attr:`taskkb.tree.Tree.content_hash`; the same hash is stored once.
         source_xml: the source text as given (``None`` when there is none).
         category, tags, meta: the user's labels and free metadata (JSON-ready).
+        packed_json: ``pack(canonical_json)``, when the caller made it already (else the
+            store does).
+        packed_source: ``source_xml`` hashed and packed (:class:`PackedText`), likewise.
     """
 
     tree_id: str
@@ -55,6 +59,8 @@ class TaskRecord:
     category: str | None = None
     tags: tuple[str, ...] = ()
     meta: Mapping[str, Any] = field(default_factory=dict)
+    packed_json: bytes | None = None
+    packed_source: PackedText | None = None
 
     @classmethod
     def from_tree(

@@ -173,8 +173,8 @@ def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any
         conn.execute(sa.insert(table), list(rows))
         return
     cols = list(rows[0])
-    convert = [
-        (i, _memoized(f)) for i, c in enumerate(cols)
+    convert = [  # JSON values repeat (a file's tags); time stamps are cached already
+        (i, _memoized(f) if f is json.dumps else f) for i, c in enumerate(cols)
         if (f := _SQLITE_BIND.get(type(table.c[c].type)))
     ]
     params = []

@@ -11,7 +11,7 @@ import sqlalchemy as sa
 from sqlalchemy import bindparam
 from sqlalchemy.engine import Connection
 
-from taskkb.store.packing import pack, text_hash
+from taskkb.store.packing import PackedText, pack, text_hash
 from taskkb.store.reads import Reader
 from taskkb.store.records import (
     STDIN_SOURCE,
@@ -56,7 +56,7 @@ class _Slot:
     stdin: bool
     values: dict[str, Any] | None = None
     text_hash: str | None = None  # the hash of the source text it refers to now
-    new_text: str | None = None  # a newer text of its primary file, same content
+    new_text: str | PackedText | None = None  # a newer text of its primary file, same content
     dropped: bool = False
     alias: _Slot | None = None
     stdin_changed: bool = False
@@ -151,11 +151,14 @@ class Transaction(Reader):
                 if rec.source_xml is not None and rec.source == dup.source and dup.id:
                     # Same tree, but its file's text may have changed elsewhere (comments,
                     # other trees): the task's source follows its primary file.
-                    h = hashed.get(id(rec.source_xml))
-                    if h is None:
-                        h = hashed[id(rec.source_xml)] = text_hash(rec.source_xml)
+                    if rec.packed_source is not None:
+                        h = rec.packed_source.hash
+                    else:
+                        h = hashed.get(id(rec.source_xml))
+                        if h is None:
+                            h = hashed[id(rec.source_xml)] = text_hash(rec.source_xml)
                     if h != dup.text_hash:
-                        dup.new_text, dup.text_hash = rec.source_xml, h
+                        dup.new_text, dup.text_hash = rec.packed_source or rec.source_xml, h
                 plan.append(("duplicate", dup, None))
                 continue
             replaced = None
@@ -207,8 +210,9 @@ class Transaction(Reader):
             "category": rec.category,
             "tags": list(rec.tags),
             "meta": dict(rec.meta),
-            "tree_json": pack(rec.canonical_json),
-            _SOURCE_TEXT: rec.source_xml,
+            "tree_json": (rec.packed_json if rec.packed_json is not None
+                          else pack(rec.canonical_json)),
+            _SOURCE_TEXT: rec.packed_source if rec.packed_source is not None else rec.source_xml,
             "content_hash": rec.content_hash,
             "updated_at": now,
         }
@@ -333,18 +337,20 @@ class Transaction(Reader):
     def _intern_sources(self, rows: Sequence[dict[str, Any]]) -> None:
         """Replace each planned row's source text by the id of its ``sources`` row, storing
         the texts not stored yet (each distinct text hashed and compressed once: the trees
-        of one file share its text)."""
+        of one file share its text). A row's text is a ``str``, or a :class:`PackedText`
+        hashed and compressed already."""
         s = sources.c
         ids: dict[str, int | None] = {}  # hash -> id
-        hash_of: dict[int, str] = {}  # id(text) -> hash: a file's trees share one str
-        texts: dict[str, str] = {}
+        hash_of: dict[int, str] = {}  # id(text) -> hash: a file's trees share one object
+        texts: dict[str, str | PackedText] = {}
         for row in rows:
             text = row.get(_SOURCE_TEXT)
             if text is None:
                 continue
             h = hash_of.get(id(text))
             if h is None:
-                h = hash_of[id(text)] = text_hash(text)
+                h = text.hash if isinstance(text, PackedText) else text_hash(text)
+                hash_of[id(text)] = h
                 texts.setdefault(h, text)
             ids[h] = None
         if ids:
@@ -354,10 +360,12 @@ class Transaction(Reader):
                 ids.update((h, int(i)) for h, i in self._conn.execute(q))
             missing = [h for h in wanted if ids[h] is None]
             if missing:
-                _insert_rows(self._conn, sources, [
-                    {"hash": h, "size": len(texts[h].encode("utf-8")), "data": pack(texts[h])}
-                    for h in missing
-                ])
+                new_rows = []
+                for h in missing:
+                    text = texts[h]
+                    p = text if isinstance(text, PackedText) else PackedText.of(text)
+                    new_rows.append({"hash": h, "size": p.size, "data": p.data})
+                _insert_rows(self._conn, sources, new_rows)
                 for chunk in _chunks(missing):
                     q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
                     ids.update((h, int(i)) for h, i in self._conn.execute(q))
