@@ -41,6 +41,7 @@ from taskkb.store import (
     resolve_url,
     upgrade,
 )
+from taskkb.store.schema import tasks
 from taskkb.tree import Kind, Node, Tree
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -326,6 +327,31 @@ def test_records_packed_by_the_caller_store_what_plain_ones_do(db_url: str) -> N
         s.close()
     assert len(rows[0]) == 2 and rows[0] == rows[1]
     assert unpack(rows[1][0][1]) == plain[0].canonical_json
+
+
+def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url: str) -> None:
+    """The ids add_tasks returns (on SQLite taken from the AUTOINCREMENT sequence, without a
+    query) are the ids the rows got, by content hash: after removals, and when the sequence
+    was set back by hand (then they are looked up)."""
+    s = open_store(db_url)
+
+    def check(recs: list[TaskRecord]) -> None:
+        outs = s.add_tasks(recs)
+        with s.engine.connect() as conn:
+            by_hash = dict(conn.execute(sa.select(tasks.c.content_hash, tasks.c.id)).all())
+        assert [o.task_id for o in outs] == [by_hash[r.content_hash] for r in recs]
+        assert {o.status for o in outs} == {"stored"}
+
+    check([record("a.xml", f"T{i}", "Pick", f"P{i}") for i in range(3)])
+    with s.transaction() as tx:
+        tx.remove_tasks(s.task_ids()[1:])
+    check([record("b.xml", f"U{i}", "Place", f"Q{i}") for i in range(3)])
+    assert s.task_ids()[1] == 4  # ids are never reused
+    if s.engine.dialect.name == "sqlite":
+        with s.engine.begin() as conn:
+            conn.exec_driver_sql("UPDATE sqlite_sequence SET seq = 1 WHERE name = 'tasks'")
+        check([record("c.xml", f"V{i}", "Weld", f"R{i}") for i in range(3)])
+    s.close()
 
 
 def test_dedup_by_content(store: Store) -> None:

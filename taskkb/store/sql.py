@@ -159,6 +159,34 @@ def _copy_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]
     return True
 
 
+def _autoincrement_seq(conn: Connection, table: Table) -> int | None:
+    """SQLite's ``sqlite_sequence`` entry of an ``AUTOINCREMENT`` table (0 before its first
+    row), or None elsewhere."""
+    if conn.dialect.name != "sqlite" or not table.dialect_options["sqlite"]["autoincrement"]:
+        return None
+    cur = conn.connection.driver_connection.execute(
+        "SELECT seq FROM sqlite_sequence WHERE name = ?", (table.name,))
+    got = cur.fetchone()
+    return int(got[0]) if got else 0
+
+
+def _insert_rows_with_ids(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]
+                          ) -> range | None:
+    """:func:`_insert_rows`, and the new rows' ids in row order when they are known without
+    a query: on SQLite, for an ``AUTOINCREMENT`` table, each row inserted gets an id larger
+    than any the table ever had, so when its ``sqlite_sequence`` grew by exactly the number
+    of rows (the writer holds the lock), the ids are the numbers in between. None: look
+    them up."""
+    before = _autoincrement_seq(conn, table)
+    _insert_rows(conn, table, rows)
+    if before is None:
+        return None
+    after = _autoincrement_seq(conn, table)
+    if after is None or after - before != len(rows):
+        return None
+    return range(before + 1, after + 1)
+
+
 def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
     """A bulk INSERT (every row with the same keys). On SQLite it goes straight to the
     driver's ``executemany`` (values converted as SQLAlchemy's types would), about three

@@ -31,7 +31,7 @@ from taskkb.store.schema import (
     task_sources,
     tasks,
 )
-from taskkb.store.sql import _chunks, _in, _insert_rows, _utcnow
+from taskkb.store.sql import _chunks, _in, _insert_rows, _insert_rows_with_ids, _utcnow
 
 if TYPE_CHECKING:
     import numpy as np
@@ -296,16 +296,22 @@ class Transaction(Reader):
             assert slot.values is not None
             slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
         if live:
-            # A plain executemany, then the ids by content hash (unique): much faster than
-            # INSERT ... RETURNING in parameter order, which SQLite runs one row at a time.
-            _insert_rows(self._conn, tasks, [slot.values or {} for slot in live])
-            new_ids: dict[str, int] = {}
-            for chunk in _chunks([slot.hash for slot in live]):
-                q = sa.select(t.content_hash, t.id).where(_in(self._conn, t.content_hash, chunk))
-                new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
-            for slot in live:
-                slot.id = new_ids[slot.hash]
-            self._bare.update(new_ids.values())
+            # A plain executemany, then the ids from SQLite's sequence, else by content hash
+            # (unique): much faster than INSERT ... RETURNING in parameter order, which
+            # SQLite runs one row at a time.
+            made = _insert_rows_with_ids(self._conn, tasks, [slot.values or {} for slot in live])
+            if made is not None:
+                for slot, task_id in zip(live, made, strict=True):
+                    slot.id = task_id
+            else:
+                new_ids: dict[str, int] = {}
+                for chunk in _chunks([slot.hash for slot in live]):
+                    q = sa.select(t.content_hash, t.id).where(
+                        _in(self._conn, t.content_hash, chunk))
+                    new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
+                for slot in live:
+                    slot.id = new_ids[slot.hash]
+            self._bare.update(int(slot.id) for slot in live if slot.id is not None)
         if moved:
             # In key order: files come in path order, so the primary key grows at its right
             # end, whose B-tree pages split full (in a file's tree order, PostgreSQL's were
@@ -365,10 +371,13 @@ class Transaction(Reader):
                     text = texts[h]
                     p = text if isinstance(text, PackedText) else PackedText.of(text)
                     new_rows.append({"hash": h, "size": p.size, "data": p.data})
-                _insert_rows(self._conn, sources, new_rows)
-                for chunk in _chunks(missing):
-                    q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
-                    ids.update((h, int(i)) for h, i in self._conn.execute(q))
+                made = _insert_rows_with_ids(self._conn, sources, new_rows)
+                if made is not None:
+                    ids.update(zip(missing, made, strict=True))
+                else:
+                    for chunk in _chunks(missing):
+                        q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
+                        ids.update((h, int(i)) for h, i in self._conn.execute(q))
         for row in rows:
             if _SOURCE_TEXT in row:
                 text = row.pop(_SOURCE_TEXT)
