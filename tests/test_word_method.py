@@ -13,7 +13,7 @@ import random
 import numpy as np
 import pytest
 
-from taskkb.methods.word import WordMethod, leaf_terms, path_weight
+from taskkb.methods.word import WordMethod, leaf_terms, path_weight, row_sums
 from taskkb.similarity import angular_similarity, magnitude_similarity
 from taskkb.text import TextRule
 from taskkb.tree import Kind, Node, Tree
@@ -170,6 +170,34 @@ def test_batch_equals_recursive_reference_on_random_trees(method, glove):
     # Batching changes nothing: one at a time gives the same rows.
     singles = np.vstack([method.embed([t]).vectors[0] for t in trees[:10]])
     np.testing.assert_allclose(singles, batch.vectors[:10], atol=1e-7)
+    # ... to the last bit: a row's sum involves its own entries only.
+    assert singles.tobytes() == batch.vectors[:10].tobytes()
+    shuffled = trees[10:30][::-1]
+    again = method.embed(shuffled).vectors
+    assert again[::-1].tobytes() == batch.vectors[10:30].tobytes()
+
+
+@pytest.mark.parametrize("block", [1, 3, 64, 8192])
+def test_row_sums_is_the_sparse_product(block):
+    """row_sums against the product of the same matrix written out dense, with rows that
+    have no entries, rows longer than a block, and repeated columns."""
+    rng = np.random.default_rng(block)
+    dense = rng.normal(size=(40, 7))
+    n_rows = 30
+    counts = rng.integers(0, 9, size=n_rows)
+    counts[[0, 5]] = 0
+    counts[7] = 20
+    rows = np.repeat(np.arange(n_rows), counts)
+    cols = rng.integers(0, 40, size=len(rows))
+    cols[1:4] = cols[0] if counts[1] >= 4 else cols[1:4]
+    vals = rng.normal(size=len(rows))
+    matrix = np.zeros((n_rows, 40))
+    for r, c, v in zip(rows, cols, vals, strict=True):
+        matrix[r, c] += v
+    got = row_sums(n_rows, rows.tolist(), cols.tolist(), vals.tolist(), dense, block=block)
+    np.testing.assert_allclose(got, matrix @ dense, rtol=1e-12, atol=1e-12)
+    assert not got[[0, 5]].any()
+    assert row_sums(3, [], [], [], dense).tolist() == [[0.0] * 7] * 3
 
 
 def test_leaf_weights_sum_like_eq3():

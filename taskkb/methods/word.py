@@ -9,8 +9,8 @@ Stage 2, Eqs. (2)-(3): bottom-up, a control node's vector aggregates its ordered
 Because AGG is linear, a tree's vector is a weighted sum of its leaves' vectors: the weight of
 a leaf is the product, over the nodes on its path, of ``p(i) / m`` (``i`` its position among
 ``m`` siblings). :func:`leaf_terms` computes those weights with plain Python arithmetic; the
-batch is then two sparse-matrix products (trees x phrases, phrases x words) and one dense one
-(words x dim), with no numpy call per node.
+batch is then two weighted sums of rows (:func:`row_sums`: trees of phrases, phrases of
+words), with no numpy call per node.
 
 Node kinds, until the typed method gives each its own treatment:
 
@@ -108,6 +108,40 @@ _WORD_LEAF_KINDS = LEAF_KINDS | {Kind.SUBTREE}  # is_word_leaf for a node withou
 _PASS_THROUGH = frozenset({Kind.DECORATOR, Kind.SUBTREE})
 
 
+ROW_SUMS_BLOCK = 8192  # entries gathered at once by row_sums (bounds its temporary memory)
+
+
+def row_sums(n_rows: int, rows: Sequence[int], cols: Sequence[int], vals: Sequence[float],
+             dense: np.ndarray, block: int = ROW_SUMS_BLOCK) -> np.ndarray:
+    """``(n_rows, dim)`` float64: row ``r`` is the sum of ``vals[k] * dense[cols[k]]`` over
+    the entries ``k`` with ``rows[k] == r`` (``rows`` ascending), i.e. the sparse matrix
+    ``(vals, (rows, cols))`` times ``dense``, with numpy alone (importing scipy's sparse
+    module took 0.12-0.2 s of every process that embeds).
+
+    A row's entries are added in their order and only with each other, so a tree's vector
+    is bit for bit the same whatever else is in its batch. Entries are gathered ``block``
+    at a time (whole rows), so the temporary is ``block x dim``, not ``entries x dim``.
+    """
+    import numpy as np
+
+    out = np.zeros((n_rows, dense.shape[1]), dtype=np.float64)
+    if not len(rows):
+        return out
+    r = np.asarray(rows, dtype=np.int64)
+    c = np.asarray(cols, dtype=np.int64)
+    v = np.asarray(vals, dtype=np.float64)
+    starts = np.flatnonzero(np.concatenate(([True], r[1:] != r[:-1])))
+    ends = np.append(starts[1:], len(r))
+    g = 0
+    while g < len(starts):
+        h = max(g + 1, int(np.searchsorted(ends, starts[g] + block, side="right")))
+        lo, hi = int(starts[g]), int(ends[h - 1])
+        terms = np.asarray(dense[c[lo:hi]], dtype=np.float64) * v[lo:hi, None]
+        out[r[starts[g:h]]] = np.add.reduceat(terms, starts[g:h] - lo, axis=0)
+        g = h
+    return out
+
+
 @lru_cache(maxsize=8)
 def _decay_table(decay: float, size: int = 64) -> tuple[float, ...]:
     """``p(i)`` for the first ``size`` positions (exactly ``math.exp(-i / decay)``)."""
@@ -120,12 +154,11 @@ def phrase_vectors(
     """Eq. (1) for each phrase at once, ``(P, dim)`` float64, with each phrase's unknown words
     and whether any of its words was known (else its row is zero).
 
-    One sparse ``phrases x words`` matrix (each known word weighs ``1/|known words|``) times
-    the slice of the model those words use; the rows are read in ascending order, which is
-    faster on the default model's memory map.
+    Each known word weighs ``1/|known words|`` (:func:`row_sums`) in the slice of the model
+    those words use; the rows are read in ascending order, which is faster on the default
+    model's memory map.
     """
     import numpy as np
-    from scipy import sparse
 
     word_ids: dict[int, int] = {}  # model row -> local column, first seen first
     rows: list[int] = []
@@ -148,11 +181,8 @@ def phrase_vectors(
     rank[order] = np.arange(len(used))
     word_matrix = (np.asarray(wv.vectors[used[order]], dtype=np.float64) if len(used)
                    else np.zeros((0, wv.dim)))
-    matrix = sparse.csr_matrix(
-        (vals, (rows, rank[np.asarray(cols, dtype=np.int64)] if cols else [])),
-        shape=(len(phrases), len(used)),
-    )
-    vectors = np.asarray(matrix @ word_matrix, dtype=np.float64)
+    local = rank[np.asarray(cols, dtype=np.int64)] if cols else []
+    vectors = row_sums(len(phrases), rows, local, vals, word_matrix)
     return vectors.reshape(len(phrases), wv.dim), oov, known_any
 
 
@@ -284,9 +314,8 @@ class WordMethod:
         return self.identity.dim
 
     def embed(self, trees: Sequence[TreeLike]) -> EmbeddingBatch:
-        """Embed a batch: one Python pass over the nodes, then sparse products."""
+        """Embed a batch: one Python pass over the nodes, then weighted sums of rows."""
         import numpy as np
-        from scipy import sparse
 
         wv = self._wv()
         phrase_ids: dict[tuple[str, ...], int] = {}
@@ -306,14 +335,14 @@ class WordMethod:
 
         n = len(trees)
         phrase_vecs, phrase_oov, phrase_known = phrase_vectors(wv, list(phrase_ids))
-        tree_matrix = sparse.csr_matrix((vals, (rows, cols)), shape=(n, len(phrase_ids)))
-        vectors = np.asarray(tree_matrix @ phrase_vecs, dtype=np.float32).reshape(n, wv.dim)
+        vectors = row_sums(n, rows, cols, vals, phrase_vecs).astype(np.float32)
+        vectors = vectors.reshape(n, wv.dim)
 
         oov, empty = tree_oov(tree_phrases, phrase_oov, phrase_known)
         return EmbeddingBatch(self.name, wv.identity, vectors, oov, empty, [() for _ in trees])
 
     linear = True  # a tree is a weighted sum of its leaves: transfer arithmetic is exact
-    parallel = True  # numpy and scipy only: safe to run in forked ingest workers
+    parallel = True  # numpy only: safe to run in forked ingest workers
 
     def path_weight(self, tree: TreeLike, path: str | Path) -> float:
         """The factor of the sub-tree at ``path`` in the tree's vector (see :func:`path_weight`)."""
