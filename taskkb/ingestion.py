@@ -36,6 +36,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from taskkb.errors import TaskKBError
+from taskkb.formats import DEFAULT_LIMITS, format_of, read_text
+from taskkb.formats.btcpp import read_btcpp
+from taskkb.formats.safexml import read_bounded
 from taskkb.store.packing import PackedText, pack_utf8
 from taskkb.tree import Kind, Tree
 
@@ -125,8 +128,6 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
 
     Each tree comes with whether it may hold ``SubTree`` nodes (else its references need
     no walk)."""
-    from taskkb.formats import DEFAULT_LIMITS, format_of, read_text
-
     has_path = source.path is not None
     try:
         source.name.encode("utf-8")
@@ -141,14 +142,10 @@ def read_source(source: Source) -> tuple[PreparedFile, list[tuple[Tree, bool]]]:
             data = read_stdin(DEFAULT_LIMITS.max_bytes)
             doc = read_text(data, source=source.name)
         else:
-            from taskkb.formats.safexml import read_bounded
-
             data = read_bounded(source.path, DEFAULT_LIMITS)
             base_dir = os.path.dirname(source.path) or "."
             fmt = format_of(source.name)
             if fmt == "xml":  # what read_text does with it, one call less
-                from taskkb.formats.btcpp import read_btcpp
-
                 doc = read_btcpp(data, source.name, base_dir=base_dir, limits=DEFAULT_LIMITS)
             else:
                 doc = read_text(data, source=source.name, fmt=fmt, base_dir=base_dir)
