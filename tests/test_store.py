@@ -354,6 +354,23 @@ def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url:
     s.close()
 
 
+def test_batches_larger_than_one_lookup(store: Store) -> None:
+    """Lookups by lists of keys go in chunks (100 values on PostgreSQL, 500 on SQLite):
+    a batch over several chunks finds every stored task again, by content and by key."""
+    from taskkb.store.sql import lookup_chunk
+
+    with store.engine.connect() as conn:
+        n = 2 * lookup_chunk(conn) + 7
+    recs = [record(f"f{i % 3}.xml", f"T{i}", "Pick", f"P{i}") for i in range(n)]
+    first = store.add_tasks(recs)
+    assert {o.status for o in first} == {"stored"} and len({o.task_id for o in first}) == n
+    again = store.add_tasks(recs)
+    assert [o.status for o in again] == ["duplicate"] * n
+    assert [o.task_id for o in again] == [o.task_id for o in first]
+    got = store.get_tasks([o.task_id for o in first])
+    assert [t.tree_id for t in got] == [r.tree_id for r in recs]
+
+
 def test_dedup_by_content(store: Store) -> None:
     a = record("a.xml", "T", "Pick", "Place")
     same_elsewhere = TaskRecord.from_tree(tree("T", "Pick", "Place"), "b.xml")

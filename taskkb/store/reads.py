@@ -29,7 +29,7 @@ from taskkb.store.schema import (
     task_sources,
     tasks,
 )
-from taskkb.store.sql import _aware, _chunks, _in
+from taskkb.store.sql import _aware, _chunks, _in, lookup_chunk
 from taskkb.store.summary import max_task_id
 
 if TYPE_CHECKING:
@@ -103,6 +103,7 @@ class Reader:
 
     def __init__(self, conn: Connection) -> None:
         self._conn = conn
+        self._chunk = lookup_chunk(conn)
         self.lookups = Lookups.over(conn)
         """The small reads of a query, as the light path runs them (one SQL text each)."""
         self._max_id = max_task_id(conn.dialect.name)
@@ -137,7 +138,7 @@ class Reader:
         """Tasks by id, in the order asked; unknown ids are left out."""
         found: dict[int, StoredTask] = {}
         unique = self._storable(task_ids)
-        for chunk in _chunks(unique):
+        for chunk in _chunks(unique, self._chunk):
             q = _select_tasks().where(_in(self._conn, tasks.c.id, chunk))
             found.update((r.id, _task(r)) for r in self._conn.execute(q))
         return [found[i] for i in unique if i in found]
@@ -198,7 +199,7 @@ class Reader:
     def ids_by_content_hash(self, hashes: Sequence[str]) -> dict[str, int]:
         """The ids of the stored tasks with these content hashes (absent ones left out)."""
         found: dict[str, int] = {}
-        for chunk in _chunks(list(dict.fromkeys(hashes))):
+        for chunk in _chunks(list(dict.fromkeys(hashes)), self._chunk):
             q = sa.select(tasks.c.content_hash, tasks.c.id).where(
                 _in(self._conn, tasks.c.content_hash, chunk))
             found.update((r[0], r[1]) for r in self._conn.execute(q))
@@ -221,14 +222,14 @@ class Reader:
         does, whatever other files define)."""
         o = task_sources.c
         files: dict[int, set[str]] = {int(i): set() for i in task_ids}
-        for chunk in _chunks(sorted(files)):
+        for chunk in _chunks(sorted(files), self._chunk):
             q = sa.select(o.task_id, o.source).where(_in(self._conn, o.task_id, chunk))
             for task_id, source in self._conn.execute(q):
                 files[int(task_id)].add(source)
         wanted = set(tree_ids)
         defines: dict[str, set[str]] = {}
         all_files = sorted(set().union(*files.values())) if files else []
-        for chunk in _chunks(all_files):
+        for chunk in _chunks(all_files, self._chunk):
             q = sa.select(o.source, o.tree_id).where(_in(self._conn, o.source, chunk))
             for source, tree_id in self._conn.execute(q):
                 if tree_id in wanted:
@@ -318,7 +319,7 @@ class Reader:
 
         e = embeddings.c
         found: dict[int, bytes] = {}
-        for chunk in _chunks(list(dict.fromkeys(int(i) for i in task_ids))):
+        for chunk in _chunks(list(dict.fromkeys(int(i) for i in task_ids)), self._chunk):
             q = sa.select(e.task_id, e.vector).where(
                 e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
             )
@@ -344,7 +345,7 @@ class Reader:
 
         if task_ids is not None:
             wanted = sorted({int(i) for i in task_ids})
-            for chunk in _chunks(wanted):
+            for chunk in _chunks(wanted, self._chunk):
                 yield rows(sa.select(*cols).where(_in(self._conn, t.id, chunk)).order_by(t.id))
             return
         q = sa.select(*cols).where(t.id > bindparam("after")).order_by(t.id).limit(batch)
@@ -362,7 +363,7 @@ class Reader:
         """Source texts by id, each unpacked once."""
         found: dict[int, str] = {}
         s = sources.c
-        for chunk in _chunks(sorted(source_ids)):
+        for chunk in _chunks(sorted(source_ids), self._chunk):
             q = sa.select(s.id, s.data).where(_in(self._conn, s.id, chunk))
             found.update((int(i), unpack(d)) for i, d in self._conn.execute(q))
         return found
@@ -409,7 +410,7 @@ class Reader:
         """Ids of the tasks whose trees use any of these sub-tree IDs, ascending."""
         s = subtree_refs.c
         found: set[int] = set()
-        for chunk in _chunks(sorted(set(ref_ids))):
+        for chunk in _chunks(sorted(set(ref_ids)), self._chunk):
             q = sa.select(s.task_id).where(_in(self._conn, s.ref_id, chunk))
             found.update(self._conn.execute(q).scalars())
         return sorted(found)

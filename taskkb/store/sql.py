@@ -26,6 +26,17 @@ from sqlalchemy.engine import Connection
 from taskkb.store.schema import HexDigest
 
 _CHUNK = 500  # ids per IN (...) list: far below SQLite's and PostgreSQL's parameter limits
+_PG_CHUNK = 100
+"""Values per ``= ANY(array)`` on PostgreSQL. With 500, the planner scanned the whole of
+``tasks`` rather than probe its unique index once the table held 20,000 rows (a scan's cost
+grows with the table, the probes' with the number of values), so every lookup of an ingest
+batch read the table; with 100 (and 300) it probes the index there (docs/performance.md,
+21 December)."""
+
+
+def lookup_chunk(conn: Connection) -> int:
+    """How many values one lookup by a list of keys takes on this connection's database."""
+    return _PG_CHUNK if conn.dialect.name == "postgresql" else _CHUNK
 
 
 def _utcnow() -> datetime:

@@ -228,7 +228,7 @@ class Transaction(Reader):
         t, o = tasks.c, task_sources.c
         keys = {(r.source, r.tree_id) for r in batch if r.source != STDIN_SOURCE}
         owner_of: dict[Key, int] = {}
-        for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys))):
+        for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys)), self._chunk):
             q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
             owner_of.update(
                 ((r.source, r.tree_id), r.task_id)
@@ -239,11 +239,11 @@ class Transaction(Reader):
         with_text = tasks.outerjoin(sources, t.source_id == sources.c.id)
         select = sa.select(t.id, t.content_hash, t.source, t.from_stdin,
                            sources.c.hash.label("text_hash")).select_from(with_text)
-        for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch))):
+        for chunk in _chunks(list(dict.fromkeys(r.content_hash for r in batch)), self._chunk):
             rows.update((r.id, r) for r in self._conn.execute(
                 select.where(_in(self._conn, t.content_hash, chunk))
             ))
-        for chunk in _chunks(sorted(set(owner_of.values()) - set(rows))):
+        for chunk in _chunks(sorted(set(owner_of.values()) - set(rows)), self._chunk):
             rows.update((r.id, r) for r in self._conn.execute(
                 select.where(_in(self._conn, t.id, chunk))
             ))
@@ -252,7 +252,7 @@ class Transaction(Reader):
                      text_hash=r.text_hash)
             for i, r in rows.items()
         }
-        for chunk in _chunks(sorted(slots)):
+        for chunk in _chunks(sorted(slots), self._chunk):
             q = sa.select(o.task_id, o.source, o.tree_id).where(_in(self._conn, o.task_id, chunk))
             for r in self._conn.execute(q):
                 slots[r.task_id].occs.add((r.source, r.tree_id))
@@ -305,7 +305,7 @@ class Transaction(Reader):
                     slot.id = task_id
             else:
                 new_ids: dict[str, int] = {}
-                for chunk in _chunks([slot.hash for slot in live]):
+                for chunk in _chunks([slot.hash for slot in live], self._chunk):
                     q = sa.select(t.content_hash, t.id).where(
                         _in(self._conn, t.content_hash, chunk))
                     new_ids.update((h, int(i)) for h, i in self._conn.execute(q))
@@ -327,7 +327,7 @@ class Transaction(Reader):
                              if slot.new_text is not None and slot.id not in updated
                              and slot.values is None])
         stdin_ids = [slot.id for slot in live_slots.values() if slot.stdin_changed]
-        for chunk in _chunks(stdin_ids):
+        for chunk in _chunks(stdin_ids, self._chunk):
             self._conn.execute(
                 sa.update(tasks).where(_in(self._conn, t.id, chunk)).values(from_stdin=True))
         # A task that lost the key of its primary source names another holder instead.
@@ -361,7 +361,7 @@ class Transaction(Reader):
             ids[h] = None
         if ids:
             wanted = list(ids)
-            for chunk in _chunks(wanted):
+            for chunk in _chunks(wanted, self._chunk):
                 q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
                 ids.update((h, int(i)) for h, i in self._conn.execute(q))
             missing = [h for h in wanted if ids[h] is None]
@@ -375,7 +375,7 @@ class Transaction(Reader):
                 if made is not None:
                     ids.update(zip(missing, made, strict=True))
                 else:
-                    for chunk in _chunks(missing):
+                    for chunk in _chunks(missing, self._chunk):
                         q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
                         ids.update((h, int(i)) for h, i in self._conn.execute(q))
         for row in rows:
@@ -387,7 +387,7 @@ class Transaction(Reader):
         """Note the texts these tasks refer to now, about to be replaced or let go, for
         :meth:`collect_sources`."""
         t = tasks.c
-        for chunk in _chunks(list(task_ids)):
+        for chunk in _chunks(list(task_ids), self._chunk):
             q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
             self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
 
@@ -398,7 +398,7 @@ class Transaction(Reader):
         self._released.clear()
         gone = 0
         s = sources.c
-        for chunk in _chunks(released):
+        for chunk in _chunks(released, self._chunk):
             unused = (
                 sa.delete(sources)
                 .where(_in(self._conn, s.id, chunk))
@@ -425,7 +425,7 @@ class Transaction(Reader):
             [{"b_id": slot.id, "b_src": row["source_id"]} for slot, row in zip(
                 slots, rows, strict=True)],
         )
-        for chunk in _chunks(ids):
+        for chunk in _chunks(ids, self._chunk):
             self._conn.execute(
                 sa.update(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk))
                 .values(seq=self.seq))
@@ -453,7 +453,7 @@ class Transaction(Reader):
             upd.values({c: bindparam(f"b_{c}") for c in cols}),
             [{"b_id": i, **{f"b_{c}": (updated[i].values or {})[c] for c in cols}} for i in ids],
         )
-        for chunk in _chunks(ids):
+        for chunk in _chunks(ids, self._chunk):
             self._conn.execute(
                 sa.delete(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk)))
             self._conn.execute(
@@ -538,7 +538,7 @@ class Transaction(Reader):
         gone: list[int] = []
         unique = self._storable(task_ids)
         t = tasks.c
-        for chunk in _chunks(unique):
+        for chunk in _chunks(unique, self._chunk):
             q = sa.delete(tasks).where(_in(self._conn, t.id, chunk)).returning(t.id, t.source_id)
             for task_id, source_id in self._conn.execute(q):
                 gone.append(int(task_id))
@@ -568,7 +568,7 @@ class Transaction(Reader):
         o = task_sources.c
         wanted = {source: set(ids) for source, ids in keep.items()}
         stale: list[tuple[str, str, int]] = []
-        for chunk in _chunks(list(wanted)):
+        for chunk in _chunks(list(wanted), self._chunk):
             q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
             stale.extend(
                 (r.source, r.tree_id, r.task_id)
@@ -592,7 +592,7 @@ class Transaction(Reader):
         ids = sorted({task_id for _, _, task_id in stale})
         held: dict[int, set[str]] = {i: set() for i in ids}
         primary: dict[int, tuple[str, bool]] = {}
-        for chunk in _chunks(ids):
+        for chunk in _chunks(ids, self._chunk):
             for r in self._conn.execute(
                 sa.select(o.task_id, o.source).where(_in(self._conn, o.task_id, chunk))
             ):
@@ -641,7 +641,7 @@ class Transaction(Reader):
         stale = [tid for tid in order
                  if tid not in self._bare or (method, model_id, tid) in self._bare_put]
         self._bare_put.update((method, model_id, tid) for tid in order if tid in self._bare)
-        for chunk in _chunks(stale):
+        for chunk in _chunks(stale, self._chunk):
             self._conn.execute(
                 sa.delete(embeddings).where(
                     e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
@@ -699,7 +699,7 @@ class Transaction(Reader):
         if not refs:
             return
         ids = [int(i) for i in refs]
-        for chunk in _chunks(ids):
+        for chunk in _chunks(ids, self._chunk):
             self._conn.execute(
                 sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
         rows = []
