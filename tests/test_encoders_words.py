@@ -116,8 +116,9 @@ def test_default_vocabulary_cache_gives_the_parquet_words_in_row_order(_cache_di
     expected = pq.read_table(parquet).column("index").to_pylist()
     wordsmod.clear_cache()
     cold = load_word_vectors()  # no cache yet: read from the parquet file, then cached
-    files = list((_cache_dir / "vocabulary").iterdir())
-    assert [f.name for f in files] == [f"glove-6b-50d-{cold.identity.checksum[:32]}.txt"]
+    files = sorted(f.name for f in (_cache_dir / "vocabulary").iterdir())
+    stem = f"glove-6b-50d-{cold.identity.checksum[:32]}"
+    assert files == [f"{stem}.sorted", f"{stem}.txt"]
     wordsmod.clear_cache()
     warm = load_word_vectors()  # from the cache file
     assert warm is not cold
@@ -137,7 +138,7 @@ def test_default_vocabulary_cache_gives_the_parquet_words_in_row_order(_cache_di
 def test_damaged_vocabulary_cache_is_ignored_and_rewritten(_cache_dir: Path, damage: str) -> None:
     wordsmod.clear_cache()
     good = list(load_word_vectors().words)
-    (path,) = (_cache_dir / "vocabulary").iterdir()
+    (path,) = (_cache_dir / "vocabulary").glob("*.txt")
     data = path.read_bytes()
     header, _, body = data.partition(b"\n")
     if damage == "truncate":
@@ -487,3 +488,85 @@ def test_gensim_data_respects_taskkb_offline(monkeypatch: pytest.MonkeyPatch) ->
     with pytest.raises(ModelError, match=r"glove-twitter-200.*TASKKB_OFFLINE"):
         load_word_vectors("glove-twitter-200")
     assert time.monotonic() - start < 1
+
+
+def _probe_words(words: list[str]) -> list[str]:
+    """Words to look up: a spread of the vocabulary, every word too long for the sorted
+    table, non-ASCII ones, and near misses that are not words."""
+    from taskkb.encoders.vocabulary import WIDTH
+
+    picked = words[::997] + [w for w in words if len(w.encode("utf-8")) > WIDTH]
+    picked += [w for w in words[:50000] if not w.isascii()][:200]
+    misses = ["zzqqxxnotaword", "", "the\x00", "the ", " the", "Grasp", "-" * 69, "é" * 13,
+              words[5] + "\x00", words[7][:-1] if len(words[7]) > 1 else "q"]
+    return picked + misses
+
+
+def test_sorted_vocabulary_answers_as_the_dict_does(_cache_dir: Path) -> None:
+    """A process that finds the sorted table looks words up in it (no dict, no word list);
+    every answer is the dict's, built here from the package's own word list."""
+    import pyarrow.parquet as pq
+
+    _npy, parquet = glove_files()
+    words = pq.read_table(parquet).column("index").to_pylist()
+    row = {w: i for i, w in enumerate(words)}
+    wordsmod.clear_cache()
+    load_word_vectors()  # cold: writes both caches
+    wordsmod.clear_cache()
+    warm = load_word_vectors()
+    assert warm._key_to_index is None and warm._words is None  # served by the table
+    probe = _probe_words(words)
+    assert warm.indices(probe) == [row.get(w) for w in probe]
+    assert [warm.index(w) for w in probe[:50]] == [row.get(w) for w in probe[:50]]
+    assert [w in warm for w in probe] == [w in row for w in probe]
+    assert 3 not in warm  # not a str
+    np.testing.assert_array_equal(warm.vector("grasp"), warm.vectors[row["grasp"]])
+    assert warm.words == words and len(warm) == len(words)  # read when asked for
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "header", "count", "empty"])
+def test_damaged_sorted_vocabulary_is_ignored_and_rewritten(_cache_dir: Path,
+                                                           damage: str) -> None:
+    from taskkb.encoders import vocabulary
+
+    wordsmod.clear_cache()
+    good = load_word_vectors().indices(["grasp", "ball", "robot"])
+    (path,) = (_cache_dir / "vocabulary").glob("*.sorted")
+    data = bytearray(path.read_bytes())
+    header_end = data.index(b"\n") + 1
+    if damage == "truncate":
+        data = data[: len(data) - 28]
+    elif damage == "flip":  # one byte of a word: the digest no longer matches
+        data[header_end + 5] ^= 0x01
+    elif damage == "header":
+        data[:header_end] = b"taskkb-sorted-vocabulary/9" + bytes(data[26:header_end])
+    elif damage == "count":
+        data[:header_end] = data[:header_end].replace(b" 400000 ", b" 399999 ", 1)
+    else:
+        data = bytearray()
+    path.write_bytes(bytes(data))
+    assert vocabulary.read_table(path, 400000, list) is None
+    wordsmod.clear_cache()
+    again = load_word_vectors()
+    assert again._sorted is None  # the dict this time
+    assert again.indices(["grasp", "ball", "robot"]) == good
+    assert vocabulary.read_table(path, 400000, list) is not None  # written again
+
+
+def test_sorted_table_of_a_small_vocabulary(tmp_path: Path) -> None:
+    """build/write/read on words chosen to be awkward, against a dict; repeated words make no
+    table (a dict keeps the last row of a repeated word)."""
+    from taskkb.encoders import vocabulary
+
+    words = ["b", "a", "é", "ab", "a b", "x" * 24, "y" * 25, "\u2028", "Z", "aa"]
+    table = vocabulary.build_table(words)
+    assert table is not None and len(table) == len(words) - 1  # "y" * 25 is too long
+    path = tmp_path / "t.sorted"
+    vocabulary.write_table(path, table, len(words))
+    got = vocabulary.read_table(path, len(words), lambda: words)
+    assert got is not None
+    probe = [*words, "", "c", "a\x00", "x" * 23, "y" * 26, "é" * 2]
+    row = {w: i for i, w in enumerate(words)}
+    assert got.get_many(probe) == [row.get(w) for w in probe]
+    assert vocabulary.read_table(path, len(words) + 1, list) is None
+    assert vocabulary.build_table(["a", "b", "a"]) is None

@@ -36,6 +36,8 @@ if TYPE_CHECKING:
     import numpy as np
     from gensim.models import KeyedVectors
 
+    from taskkb.encoders.vocabulary import SortedVocabulary
+
 DEFAULT_WORD_MODEL = "glove-6b-50d"
 GLOVE_NPY = "glove_6B_50d_emb.npy"
 GLOVE_INDEX = "glove_6B_index.parquet"
@@ -64,13 +66,21 @@ class WordVectors:
         self,
         identity: ModelIdentity,
         vectors: np.ndarray,
-        words: list[str],
+        words: list[str] | None,
         key_to_index: dict[str, int] | None = None,
         kv: KeyedVectors | None = None,
+        *,
+        sorted_vocabulary: SortedVocabulary | None = None,
     ) -> None:
-        if vectors.ndim != 2 or vectors.shape[0] != len(words):
+        """``words`` in row order; or None with ``sorted_vocabulary`` (the default model's
+        cached table, :mod:`taskkb.encoders.vocabulary`): then words are looked up in it,
+        and the word list and the dict are only made if ``words`` or ``kv`` is used."""
+        if words is None and sorted_vocabulary is None:
+            raise ValueError("WordVectors needs its words or a sorted vocabulary")
+        count = len(words) if words is not None else sorted_vocabulary.count  # type: ignore[union-attr]
+        if vectors.ndim != 2 or vectors.shape[0] != count:
             raise ModelError(
-                f"{identity.name}: {len(words)} words but a vector matrix of shape "
+                f"{identity.name}: {count} words but a vector matrix of shape "
                 f"{tuple(vectors.shape)}"
             )
         if vectors.shape[1] != identity.dim:
@@ -79,13 +89,27 @@ class WordVectors:
             )
         self.identity = identity
         self.vectors = vectors
-        self.words = words
+        self._words = words
+        self._sorted = sorted_vocabulary if words is None else None
         self._key_to_index = (
-            key_to_index
-            if key_to_index is not None
-            else dict(zip(words, range(len(words)), strict=True))
+            key_to_index if key_to_index is not None
+            else None if self._sorted is not None
+            else dict(zip(words, range(count), strict=True))  # type: ignore[arg-type]
         )
         self._kv = kv
+
+    @property
+    def words(self) -> list[str]:
+        """Every word, in row order (read from the cache when the table serves lookups)."""
+        if self._words is None:
+            assert self._sorted is not None
+            self._words = self._sorted.words()
+        return self._words
+
+    def _dict(self) -> dict[str, int]:
+        if self._key_to_index is None:
+            self._key_to_index = dict(zip(self.words, range(len(self.words)), strict=True))
+        return self._key_to_index
 
     @classmethod
     def from_keyed_vectors(cls, kv: KeyedVectors, name: str, checksum: str) -> WordVectors:
@@ -113,30 +137,34 @@ class WordVectors:
             kv = KeyedVectors(self.dim, count=0, dtype=self.vectors.dtype)
             kv.vectors = self.vectors
             kv.index_to_key = self.words
-            kv.key_to_index = self._key_to_index
+            kv.key_to_index = self._dict()
             kv.next_index = len(self.words)
             self._kv = kv
         return self._kv
 
     def index(self, word: str) -> int | None:
         """Row of ``word`` in ``vectors``, or ``None`` when it is not in the vocabulary."""
+        if self._key_to_index is None:
+            return self._sorted.get(word)  # type: ignore[union-attr]
         return self._key_to_index.get(word)
 
     def indices(self, words: Iterable[str]) -> list[int | None]:
-        """``index`` of each word (one dict lookup each)."""
+        """``index`` of each word (one dict lookup each, or one search for them all)."""
+        if self._key_to_index is None:
+            return self._sorted.get_many(list(words))  # type: ignore[union-attr]
         get = self._key_to_index.get
         return [get(w) for w in words]
 
     def vector(self, word: str) -> np.ndarray | None:
         """The vector of ``word`` (a view), or ``None`` when it is not in the vocabulary."""
-        i = self._key_to_index.get(word)
+        i = self.index(word)
         return None if i is None else self.vectors[i]
 
     def __contains__(self, word: object) -> bool:
-        return word in self._key_to_index
+        return isinstance(word, str) and self.index(word) is not None
 
     def __len__(self) -> int:
-        return len(self.words)
+        return int(self.vectors.shape[0])
 
     def __repr__(self) -> str:
         return f"WordVectors({self.identity.name!r}, {len(self)} words, dim={self.dim})"
@@ -288,12 +316,27 @@ def _load_default_glove() -> WordVectors:
         raise ModelError(
             f"{npy}: expected a 2-D float32 matrix, got {vectors.dtype} {vectors.shape}"
         )
-    cache = vocabulary_cache_path(checksum)
-    words = read_vocabulary_cache(cache, int(vectors.shape[0]))
-    if words is None:
-        words = _read_glove_vocabulary(index)
-        write_vocabulary_cache(cache, words)
+    from taskkb.encoders import vocabulary
+
     identity = ModelIdentity(DEFAULT_WORD_MODEL, int(vectors.shape[1]), checksum)
+    count = int(vectors.shape[0])
+    cache = vocabulary_cache_path(checksum)
+
+    def all_words() -> list[str]:
+        words = read_vocabulary_cache(cache, count)
+        if words is None:
+            words = _read_glove_vocabulary(index)
+            write_vocabulary_cache(cache, words)
+        return words
+
+    table_path = cache.with_suffix(".sorted")
+    table = vocabulary.read_table(table_path, count, all_words)
+    if table is not None:
+        return WordVectors(identity, vectors, None, sorted_vocabulary=table)
+    words = all_words()
+    built = vocabulary.build_table(words) if len(words) == count else None
+    if built is not None:
+        vocabulary.write_table(table_path, built, count)
     return WordVectors(identity, vectors, words)
 
 

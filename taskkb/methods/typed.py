@@ -341,7 +341,7 @@ class TypedMethod:
                 directions = q.T
             else:
                 directions = (gauss / np.linalg.norm(gauss, axis=0)).T
-            sample = np.asarray(wv.vectors[: min(10_000, len(wv.words))], dtype=np.float64)
+            sample = np.asarray(wv.vectors[: min(10_000, len(wv))], dtype=np.float64)
             scale = float(np.linalg.norm(sample, axis=1).mean()) if len(sample) else 1.0
             self._tables = (theta, np.ascontiguousarray(directions * (self.marker * scale)))
         return self._tables
