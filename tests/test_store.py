@@ -327,6 +327,14 @@ def test_records_packed_by_the_caller_store_what_plain_ones_do(db_url: str) -> N
         s.close()
     assert len(rows[0]) == 2 and rows[0] == rows[1]
     assert unpack(rows[1][0][1]) == plain[0].canonical_json
+    # A packed text that is not of the record's own text is not trusted: the store packs
+    # the record's text itself.
+    s = open_store(db_url)
+    other = dataclasses.replace(plain[0], tree_id="C", source="g.xml",
+                                content_hash="c" * 64, packed_source=PackedText.of("<x/>"))
+    [out] = s.add_tasks([other])
+    assert s.get_task(out.task_id).source_xml == text
+    s.close()
 
 
 def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url: str) -> None:

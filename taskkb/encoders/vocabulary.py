@@ -29,7 +29,7 @@ WIDTH = 24  # bytes of a word in the table; longer words are looked up in the wo
 _HEADER_MAX = 256
 
 
-def _dtype(width: int) -> np.dtype:
+def _dtype(width: int) -> np.dtype[np.void]:
     import numpy as np
 
     return np.dtype([("word", f"S{width}"), ("row", "<i4")])

@@ -326,6 +326,8 @@ def _load_default_glove() -> WordVectors:
         words = read_vocabulary_cache(cache, count)
         if words is None:
             words = _read_glove_vocabulary(index)
+            if len(words) != count:
+                raise ModelError(f"{root}: {len(words)} words but {count} vectors")
             write_vocabulary_cache(cache, words)
         return words
 
@@ -334,7 +336,7 @@ def _load_default_glove() -> WordVectors:
     if table is not None:
         return WordVectors(identity, vectors, None, sorted_vocabulary=table)
     words = all_words()
-    built = vocabulary.build_table(words) if len(words) == count else None
+    built = vocabulary.build_table(words)
     if built is not None:
         vocabulary.write_table(table_path, built, count)
     return WordVectors(identity, vectors, words)

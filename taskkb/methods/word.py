@@ -111,8 +111,9 @@ _PASS_THROUGH = frozenset({Kind.DECORATOR, Kind.SUBTREE})
 ROW_SUMS_BLOCK = 8192  # entries gathered at once by row_sums (bounds its temporary memory)
 
 
-def row_sums(n_rows: int, rows: Sequence[int], cols: Sequence[int], vals: Sequence[float],
-             dense: np.ndarray, block: int = ROW_SUMS_BLOCK) -> np.ndarray:
+def row_sums(n_rows: int, rows: Sequence[int] | np.ndarray, cols: Sequence[int] | np.ndarray,
+             vals: Sequence[float] | np.ndarray, dense: np.ndarray,
+             block: int = ROW_SUMS_BLOCK) -> np.ndarray:
     """``(n_rows, dim)`` float64: row ``r`` is the sum of ``vals[k] * dense[cols[k]]`` over
     the entries ``k`` with ``rows[k] == r`` (``rows`` ascending), i.e. the sparse matrix
     ``(vals, (rows, cols))`` times ``dense``, with numpy alone (importing scipy's sparse
@@ -166,8 +167,12 @@ def phrase_vectors(
     vals: list[float] = []
     oov: list[tuple[str, ...]] = []
     known_any: list[bool] = []
+    # Every distinct word looked up once, in one call (the default model's table answers a
+    # batch in one binary search: a call per phrase costs a numpy round each).
+    unique = list(dict.fromkeys(w for words in phrases for w in words))
+    row_of = dict(zip(unique, wv.indices(unique), strict=True))
     for pid, words in enumerate(phrases):
-        idx = wv.indices(words)
+        idx = [row_of[w] for w in words]
         known = [i for i in idx if i is not None]
         oov.append(tuple(w for w, i in zip(words, idx, strict=True) if i is None))
         known_any.append(bool(known))

@@ -47,8 +47,9 @@ class TaskRecord:
         source_xml: the source text as given (``None`` when there is none).
         category, tags, meta: the user's labels and free metadata (JSON-ready).
         packed_json: ``pack(canonical_json)``, when the caller made it already (else the
-            store does).
-        packed_source: ``source_xml`` hashed and packed (:class:`PackedText`), likewise.
+            store does); it is stored as given, so it must be exactly that.
+        packed_source: ``PackedText.of(source_xml)``, likewise; used only when its ``text``
+            is the very ``source_xml`` object (else the store packs ``source_xml`` itself).
     """
 
     tree_id: str

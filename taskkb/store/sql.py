@@ -175,8 +175,13 @@ def _autoincrement_seq(conn: Connection, table: Table) -> int | None:
     row), or None elsewhere."""
     if conn.dialect.name != "sqlite" or not table.dialect_options["sqlite"]["autoincrement"]:
         return None
-    cur = conn.connection.driver_connection.execute(
-        "SELECT seq FROM sqlite_sequence WHERE name = ?", (table.name,))
+    import sqlite3
+
+    try:
+        cur = conn.connection.driver_connection.execute(
+            "SELECT seq FROM sqlite_sequence WHERE name = ?", (table.name,))
+    except sqlite3.OperationalError:  # a schema made by hand without AUTOINCREMENT
+        return None
     got = cur.fetchone()
     return int(got[0]) if got else 0
 

@@ -41,6 +41,13 @@ Key = tuple[str, str]  # (source file, tree ID)
 _SOURCE_TEXT = "~source_text"  # a planned row's source text, until it becomes a source_id
 
 
+def _packed_source(rec: TaskRecord) -> PackedText | None:
+    """The record's packed source text, when it is of the record's very text (an ingest's
+    workers make them so); else None, and the store packs the text itself."""
+    p = rec.packed_source
+    return p if p is not None and p.text is rec.source_xml else None
+
+
 @dataclass(eq=False)
 class _Slot:
     """A task row as :meth:`Transaction.add_tasks` plans it (``id`` None: to be inserted).
@@ -151,14 +158,15 @@ class Transaction(Reader):
                 if rec.source_xml is not None and rec.source == dup.source and dup.id:
                     # Same tree, but its file's text may have changed elsewhere (comments,
                     # other trees): the task's source follows its primary file.
-                    if rec.packed_source is not None:
-                        h = rec.packed_source.hash
+                    packed = _packed_source(rec)
+                    if packed is not None:
+                        h = packed.hash
                     else:
                         h = hashed.get(id(rec.source_xml))
                         if h is None:
                             h = hashed[id(rec.source_xml)] = text_hash(rec.source_xml)
                     if h != dup.text_hash:
-                        dup.new_text, dup.text_hash = rec.packed_source or rec.source_xml, h
+                        dup.new_text, dup.text_hash = packed or rec.source_xml, h
                 plan.append(("duplicate", dup, None))
                 continue
             replaced = None
@@ -212,7 +220,7 @@ class Transaction(Reader):
             "meta": dict(rec.meta),
             "tree_json": (rec.packed_json if rec.packed_json is not None
                           else pack(rec.canonical_json)),
-            _SOURCE_TEXT: rec.packed_source if rec.packed_source is not None else rec.source_xml,
+            _SOURCE_TEXT: _packed_source(rec) or rec.source_xml,
             "content_hash": rec.content_hash,
             "updated_at": now,
         }
