@@ -77,6 +77,27 @@ def cache_dir() -> Path:
     return user_dir("cache")
 
 
+def write_cache_file(path: Path, parts: Iterable[bytes], prefix: str) -> None:
+    """Replace the cache file ``path`` by the bytes of ``parts``, atomically (a temporary
+    file beside it, then a rename); an unwritable cache directory is silently skipped."""
+    import tempfile
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                for part in parts:
+                    fh.write(part)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    except OSError:
+        pass
+
+
 def _read_cache(path: Path) -> dict[str, dict[str, Any]]:
     """The valid entries of the cache file; a missing or corrupt file yields ``{}``."""
     try:
@@ -105,21 +126,8 @@ def _write_cache(path: Path, entries: dict[str, dict[str, Any]]) -> None:
     """Atomically replace the cache file; an unwritable cache dir is silently skipped."""
     if len(entries) > _MAX_ENTRIES:  # keep the newest insertions
         entries = dict(list(entries.items())[-_MAX_ENTRIES:])
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        import tempfile
-
-        fd, tmp = tempfile.mkstemp(prefix=".checksums-", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump({"version": _CACHE_VERSION, "files": entries}, fh, indent=0)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-    except OSError:
-        pass
+    text = json.dumps({"version": _CACHE_VERSION, "files": entries}, indent=0)
+    write_cache_file(path, [text.encode("utf-8")], ".checksums-")
 
 
 def _hash_file(path: Path) -> str:

@@ -14,7 +14,6 @@ bytes. A file that does not match its header, or the model, is ignored (and writ
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 from collections.abc import Callable, Sequence
@@ -124,24 +123,12 @@ def build_table(words: Sequence[str], width: int = WIDTH) -> np.ndarray | None:
 def write_table(path: Path, table: np.ndarray, count: int, width: int = WIDTH) -> None:
     """Save the table for a vocabulary of ``count`` words (atomically); skipped when the
     cache directory cannot be written."""
-    import tempfile
+    from taskkb.encoders.identity import write_cache_file
 
     body = table.tobytes()
     digest = hashlib.sha256(body).hexdigest().encode("ascii")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".sorted-", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(b"%s %d %d %d %s\n" % (FORMAT, count, len(table), width, digest))
-                fh.write(body)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-    except OSError:
-        pass
+    header = b"%s %d %d %d %s\n" % (FORMAT, count, len(table), width, digest)
+    write_cache_file(path, [header, body], ".sorted-")
 
 
 def read_table(path: Path, count: int, all_words: Callable[[], list[str]]

@@ -393,28 +393,16 @@ def read_vocabulary_cache(path: Path, count: int) -> list[str] | None:
 def write_vocabulary_cache(path: Path, words: list[str]) -> None:
     """Cache the words (atomically); skipped when a word holds a line break or the cache
     directory cannot be written."""
-    import contextlib
     import hashlib
-    import tempfile
+
+    from taskkb.encoders.identity import write_cache_file
 
     if any("\n" in w for w in words):
         return
     body = "\n".join(words).encode("utf-8", "surrogatepass")
     digest = hashlib.sha256(body).hexdigest().encode("ascii")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".vocabulary-", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(b"%s %d %s\n" % (VOCABULARY_FORMAT, len(words), digest))
-                fh.write(body)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-    except OSError:
-        pass
+    header = b"%s %d %s\n" % (VOCABULARY_FORMAT, len(words), digest)
+    write_cache_file(path, [header, body], ".vocabulary-")
 
 
 def _open_head(path: Path) -> bytes:
