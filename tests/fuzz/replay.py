@@ -19,7 +19,9 @@ MODULES = {
     "xml": ("taskkb/formats/btcpp.py", "taskkb/formats/safexml.py",
             "taskkb/formats/btcpp_writer.py"),
     "json": ("taskkb/formats/jsonfmt.py", "taskkb/formats/safexml.py", "taskkb/tree.py"),
-    "tick": ("taskkb/ticking.py",),
+    "tick": ("taskkb/ticking/__init__.py", "taskkb/ticking/core.py",
+             "taskkb/ticking/leaves.py", "taskkb/ticking/controls.py",
+             "taskkb/ticking/decorators.py", "taskkb/ticking/dispatch.py"),
 }
 
 
