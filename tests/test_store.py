@@ -359,6 +359,18 @@ def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url:
         with s.engine.begin() as conn:
             conn.exec_driver_sql("UPDATE sqlite_sequence SET seq = 1 WHERE name = 'tasks'")
         check([record("c.xml", f"V{i}", "Weld", f"R{i}") for i in range(3)])
+    else:  # the ids come from the sequence, reserved before the COPY: it stays the source
+        with s.engine.begin() as conn:
+            conn.exec_driver_sql("SELECT setval(pg_get_serial_sequence('tasks', 'id'), 40)")
+        check([record("c.xml", f"V{i}", "Weld", f"R{i}") for i in range(3)])
+        assert s.task_ids()[-3:] == [41, 42, 43]
+        with s.engine.begin() as conn:  # and the column's own default goes on after them
+            made = conn.exec_driver_sql(
+                "INSERT INTO tasks (tree_id, source, tags, meta, tree_json, content_hash, "
+                "updated_at, created_at, from_stdin) SELECT tree_id, 'd.xml', tags, meta, "
+                "tree_json, sha256(content_hash), updated_at, created_at, from_stdin "
+                "FROM tasks WHERE id = 41 RETURNING id").scalar_one()
+        assert made == 44
     s.close()
 
 

@@ -187,12 +187,22 @@ def _autoincrement_seq(conn: Connection, table: Table) -> int | None:
 
 
 def _insert_rows_with_ids(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]
-                          ) -> range | None:
+                          ) -> Sequence[int] | None:
     """:func:`_insert_rows`, and the new rows' ids in row order when they are known without
-    a query: on SQLite, for an ``AUTOINCREMENT`` table, each row inserted gets an id larger
-    than any the table ever had, so when its ``sqlite_sequence`` grew by exactly the number
-    of rows (the writer holds the lock), the ids are the numbers in between. None: look
-    them up."""
+    a lookup afterwards. None: look them up.
+
+    On PostgreSQL the ids are taken from the column's sequence first, in one query, and
+    written with the rows (:func:`_reserve_ids`). On SQLite, for an ``AUTOINCREMENT`` table,
+    each row inserted gets an id larger than any the table ever had, so when its
+    ``sqlite_sequence`` grew by exactly the number of rows (the writer holds the lock), the
+    ids are the numbers in between."""
+    if not rows:
+        return []
+    if conn.dialect.name == "postgresql":
+        ids = _reserve_ids(conn, table, len(rows))
+        if ids is not None:
+            _insert_rows(conn, table, [{"id": i, **row} for i, row in zip(ids, rows, strict=True)])
+            return ids
     before = _autoincrement_seq(conn, table)
     _insert_rows(conn, table, rows)
     if before is None:
@@ -201,6 +211,22 @@ def _insert_rows_with_ids(conn: Connection, table: Table, rows: Sequence[Mapping
     if after is None or after - before != len(rows):
         return None
     return range(before + 1, after + 1)
+
+
+def _reserve_ids(conn: Connection, table: Table, n: int) -> list[int] | None:
+    """``n`` new values of the sequence behind ``table.id`` on PostgreSQL (None when the
+    column has none). Each is handed out once, whatever other writers do at the same time,
+    as the column's default would; a rolled-back transaction leaves a gap, as it would."""
+    if "id" not in table.c:
+        return None
+    found = conn.execute(
+        sa.text("SELECT pg_get_serial_sequence(:t, 'id')"), {"t": table.name}).scalar()
+    if found is None:
+        return None
+    got = conn.execute(
+        sa.text("SELECT nextval(CAST(:s AS regclass)) FROM generate_series(1, :n)"),
+        {"s": found, "n": n})
+    return [int(i) for (i,) in got]
 
 
 def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:
