@@ -616,6 +616,52 @@ def test_prune_source(store: Store) -> None:
         store.prune_source("-", set())
 
 
+def test_add_files_is_add_tasks_then_prune_sources(store: Store) -> None:
+    """add_files (the prune without reading the files' keys again) leaves what add_tasks
+    followed by prune_sources leaves, step by step: trees that left a file, a file of the
+    prune that the batch does not give (emptied), a tree given but not kept, a tree another
+    file holds too. Both ways run on one store, on files and contents of their own."""
+
+    def batches(p: str) -> list[tuple[list[TaskRecord], dict[str, set[str]]]]:
+        def r(src: str, tid: str) -> TaskRecord:
+            return record(f"{p}{src}", tid, f"{p}{tid}Act")  # a tree ID, one content
+
+        return [
+            ([r("f1", "T"), r("f1", "U"), r("f1", "V"), r("f2", "W"), r("f3", "Z")],
+             {f"{p}f1": {"T", "U", "V"}, f"{p}f2": {"W"}, f"{p}f3": {"Z"}}),
+            ([r("f1", "T"), r("f2", "W"), r("f2", "X"), r("f4", "U")],
+             {f"{p}f1": {"T"}, f"{p}f2": {"W", "X"}, f"{p}f3": set(), f"{p}f4": {"U"}}),
+            ([r("f1", "T"), r("f1", "Q"), r("f2", "X")],
+             {f"{p}f1": {"T"}, f"{p}f2": {"X"}}),
+        ]
+
+    def state(p: str) -> list[tuple[str, str, str]]:
+        with store.engine.connect() as conn:
+            rows = conn.exec_driver_sql(
+                "SELECT o.source, o.tree_id, t.tree_id FROM task_sources o "
+                "JOIN tasks t ON t.id = o.task_id").all()
+        return sorted((src[len(p):], tid, own) for src, tid, own in rows if src.startswith(p))
+
+    seen = {}
+    for p, together in (("a/", True), ("b/", False)):
+        steps = []
+        for recs, keep in batches(p):
+            with store.transaction() as tx:
+                if together:
+                    outs, removed = tx.add_files(recs, keep)
+                else:
+                    outs = tx.add_tasks(recs)
+                    removed = tx.prune_sources(keep)
+            steps.append(([o.status for o in outs], len(removed), state(p)))
+        seen[together] = steps
+    assert seen[True] == seen[False]
+    # V and Z go (U stays: f4 holds it now), then W and Q (given, but not kept)
+    assert [n for _, n, _ in seen[True]] == [0, 2, 2]
+    assert [k[:2] for k in seen[True][-1][2]] == [("f1", "T"), ("f2", "X"), ("f4", "U")]
+    with pytest.raises(ValueError), store.transaction() as tx:
+        tx.add_files([], {"-": set()})
+
+
 def test_remove_cascades(store: Store) -> None:
     model = store.get_or_create_model(GLOVE)
     keep, gone = store.add_tasks([record("a.xml", "K", "A"), record("a.xml", "G", "B")])

@@ -127,6 +127,43 @@ def test_a_put_after_an_update_in_place_replaces_and_later_puts_still_replace(
     assert [v for _, _, _, v, _ in _vector_rows(store)] == [np.full(3, 5, "<f4").tobytes()]
 
 
+def _ref_rows(store: Store) -> list[tuple[int, str, bool]]:
+    with store.engine.connect() as conn:
+        return sorted((int(t), r, bool(v)) for t, r, v in conn.exec_driver_sql(
+            "SELECT task_id, ref_id, resolved FROM subtree_refs"))
+
+
+def test_sub_tree_references_of_fresh_and_updated_tasks_are_replaced_not_added(
+        store: Store) -> None:
+    """The DELETE that set_refs skips for a task inserted (or updated in place) by the same
+    transaction is not skipped once the task has references: a second set in the
+    transaction, one in a later transaction, after an update in place and after
+    replace_content each leave only the last references."""
+    with store.transaction() as tx:
+        [p, q] = [o.task_id for o in tx.add_tasks(
+            [TaskRecord.from_tree(_tree(t, f"A{t}"), f"{t}.xml") for t in "PQ"])]
+        tx.set_refs_many({p: {"X": False, "Y": True}, q: ["Z"]})
+        tx.set_refs(p, {"Y": False})  # P again in the same transaction: replaced
+    assert _ref_rows(store) == [(p, "Y", False), (q, "Z", False)]
+    with store.transaction() as tx:  # a new transaction deletes first
+        tx.set_refs(q, ["W"])
+    assert _ref_rows(store) == [(p, "Y", False), (q, "W", False)]
+    with store.transaction() as tx:
+        [u] = tx.add_tasks([TaskRecord.from_tree(_tree("P", "Other"), "P.xml")])
+        assert (u.status, u.task_id) == ("updated", p)
+        assert tx.refs_of(p) == {}
+        tx.set_refs(p, ["V"])
+        tx.set_refs(p, ["U"])
+    assert _ref_rows(store) == [(p, "U", False), (q, "W", False)]
+    with store.transaction() as tx:
+        t = _tree("P", "Newer")
+        assert tx.replace_content(p, t.canonical_json(), t.content_hash).status == "updated"
+        assert tx.refs_of(p) == {}
+        tx.set_refs(p, ["T"])
+        tx.set_refs(p, ["S"])
+    assert _ref_rows(store) == [(p, "S", False), (q, "W", False)]
+
+
 def test_a_failing_bulk_write_raises_integrity_error_and_writes_nothing(store: Store) -> None:
     with store.transaction() as tx:
         [ok] = tx.add_tasks([TaskRecord.from_tree(_tree("A", "A"), "a.xml")])

@@ -320,9 +320,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                        p.prepared.packed_json, p.packed_source)
             for p in pending
         ]
-        outcomes = tx.add_tasks(records)
-        if prune:
-            report.removed += len(tx.prune_sources(prune))
+        outcomes, removed = tx.add_files(records, prune)
+        report.removed += len(removed)
         fresh: list[tuple[int, PreparedTree, Mapping[str, ModelIdentity]]] = []
         for p, outcome in zip(pending, outcomes, strict=True):
             if outcome.status == "duplicate":

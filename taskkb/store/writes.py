@@ -92,13 +92,15 @@ class Transaction(Reader):
         self.dirty = False
         self._model_dims: dict[int, int] = {}
         self._released: set[int] = set()  # source ids that tasks stopped referring to
-        # Tasks that had no vector rows at all when this transaction inserted them (or deleted
-        # their vectors), and the (method, model, task) rows put for them since: a put for
-        # such a task has nothing to replace, and skips its DELETE (on PostgreSQL the DELETE
-        # of a thousand fresh tasks was a quarter of an ingest's time, on tables whose
-        # statistics lag: autovacuum analyzes a minute later).
+        # Tasks that had no vector and no sub-tree reference rows at all when this
+        # transaction inserted them (or deleted those rows), and the (method, model, task)
+        # vectors and the tasks' references put for them since: a put for such a task has
+        # nothing to replace, and skips its DELETE (on PostgreSQL the DELETE of a thousand
+        # fresh tasks' vectors was a quarter of an ingest's time, on tables whose statistics
+        # lag: autovacuum analyzes a minute later).
         self._bare: set[int] = set()
         self._bare_put: set[tuple[str, int, int]] = set()
+        self._bare_refs_put: set[int] = set()
 
     def get_or_create_model(self, identity: ModelLike) -> StoredModel:
         """The model's row, recorded now if it is new."""
@@ -126,10 +128,43 @@ class Transaction(Reader):
         another file (or standard input) still holds it. Records of source ``"-"`` are never
         matched by source. Later records of the batch see the earlier ones.
         """
+        return self._add(batch)[0]
+
+    def add_files(self, batch: Sequence[TaskRecord], keep: Mapping[str, Collection[str]]
+                  ) -> tuple[list[AddOutcome], list[int]]:
+        """:meth:`add_tasks`, then :meth:`prune_sources` of ``keep`` (the tree IDs each file
+        holds now): the outcomes, and the ids of the tasks the prune deleted. The files'
+        other keys, which :meth:`add_tasks` reads anyway, are not read a second time."""
+        if STDIN_SOURCE in keep:
+            raise ValueError("trees from standard input have no file to prune by")
+        outcomes, others = self._add(batch)
+        stale: list[tuple[str, str, int]] = []
+        unread: dict[str, Collection[str]] = {}
+        for rec in batch:  # a key given now but not kept: read the file's keys again
+            if rec.source in keep and rec.tree_id not in keep[rec.source]:
+                unread[rec.source] = keep[rec.source]
+        for source, ids in keep.items():
+            held = others.get(source)
+            if held is None:
+                unread[source] = ids
+            elif source not in unread:
+                stale.extend((source, tid, task) for tid, task in held.items() if tid not in ids)
+        for chunk in _chunks(list(unread), self._chunk):
+            o = task_sources.c
+            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
+            stale.extend((r.source, r.tree_id, r.task_id) for r in self._conn.execute(q)
+                         if r.tree_id not in unread[r.source])
+        return outcomes, self._forget(stale) if stale else []
+
+    def _add(self, batch: Sequence[TaskRecord]
+             ) -> tuple[list[AddOutcome], dict[str, dict[str, int]]]:
+        """:meth:`add_tasks`, and the keys of the batch's files that the batch does not
+        give (``{source: {tree_id: task_id}}``, for each source it read), as they are after
+        it: it leaves them as they were."""
         if not batch:
-            return []
+            return [], {}
         now = _utcnow()
-        by_hash, key_owner = self._load_slots(batch)
+        by_hash, key_owner, others = self._load_slots(batch)
         initial = dict(key_owner)
         new_slots: list[_Slot] = []
         updated: dict[int, _Slot] = {}  # db id -> slot, in order of last change
@@ -208,7 +243,7 @@ class Transaction(Reader):
             final = slot.final()
             assert final.id is not None
             out.append(AddOutcome(status, final.id, replaced.id if replaced else None))
-        return out
+        return out, others
 
     @staticmethod
     def _row(rec: TaskRecord, now: datetime, *, created: bool) -> dict[str, Any]:
@@ -231,18 +266,21 @@ class Transaction(Reader):
 
     def _load_slots(
         self, batch: Sequence[TaskRecord]
-    ) -> tuple[dict[str, _Slot], dict[Key, _Slot]]:
-        """Slots of the stored tasks the batch can meet: by content hash and by key."""
+    ) -> tuple[dict[str, _Slot], dict[Key, _Slot], dict[str, dict[str, int]]]:
+        """Slots of the stored tasks the batch can meet: by content hash and by key; and the
+        other keys of the batch's files (``{source: {tree_id: task_id}}``)."""
         t, o = tasks.c, task_sources.c
         keys = {(r.source, r.tree_id) for r in batch if r.source != STDIN_SOURCE}
         owner_of: dict[Key, int] = {}
-        for chunk in _chunks(list(dict.fromkeys(src for src, _ in keys)), self._chunk):
+        wanted = list(dict.fromkeys(src for src, _ in keys))
+        others: dict[str, dict[str, int]] = {src: {} for src in wanted}
+        for chunk in _chunks(wanted, self._chunk):
             q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
-            owner_of.update(
-                ((r.source, r.tree_id), r.task_id)
-                for r in self._conn.execute(q)
-                if (r.source, r.tree_id) in keys
-            )
+            for r in self._conn.execute(q):
+                if (r.source, r.tree_id) in keys:
+                    owner_of[(r.source, r.tree_id)] = r.task_id
+                else:
+                    others[r.source][r.tree_id] = r.task_id
         rows: dict[int, Any] = {}
         with_text = tasks.outerjoin(sources, t.source_id == sources.c.id)
         select = sa.select(t.id, t.content_hash, t.source, t.from_stdin,
@@ -265,7 +303,7 @@ class Transaction(Reader):
             for r in self._conn.execute(q):
                 slots[r.task_id].occs.add((r.source, r.tree_id))
         by_hash = {slot.hash: slot for slot in slots.values()}
-        return by_hash, {k: slots[i] for k, i in owner_of.items()}
+        return by_hash, {k: slots[i] for k, i in owner_of.items()}, others
 
     def _apply(
         self,
@@ -470,10 +508,11 @@ class Transaction(Reader):
         self._log_removals(ids)
 
     def _now_bare(self, task_ids: Iterable[int]) -> None:
-        """These tasks have no vector rows now (deleted by this transaction)."""
+        """These tasks have no vector or reference rows now (deleted by this transaction)."""
         ids = set(task_ids)
         self._bare |= ids
         self._bare_put = {key for key in self._bare_put if key[2] not in ids}
+        self._bare_refs_put -= ids
 
     def _set_primary(self, slots: Sequence[_Slot]) -> None:
         """Point ``tasks.source`` of each slot at a source that still holds it."""
@@ -529,8 +568,8 @@ class Transaction(Reader):
                     updated_at=_utcnow())
         )
         self._conn.execute(sa.delete(embeddings).where(embeddings.c.task_id == task_id))
-        self._now_bare([task_id])
         self._conn.execute(sa.delete(subtree_refs).where(subtree_refs.c.task_id == task_id))
+        self._now_bare([task_id])
         self._log_removals([task_id])
         self.dirty = True
         return AddOutcome("updated", task_id)
@@ -707,7 +746,9 @@ class Transaction(Reader):
         if not refs:
             return
         ids = [int(i) for i in refs]
-        for chunk in _chunks(ids, self._chunk):
+        stale = [i for i in ids if i not in self._bare or i in self._bare_refs_put]
+        self._bare_refs_put.update(i for i in ids if i in self._bare)
+        for chunk in _chunks(stale, self._chunk):
             self._conn.execute(
                 sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
         rows = []
