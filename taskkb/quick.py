@@ -24,7 +24,7 @@ from taskkb.store.lookups import Lookups
 if TYPE_CHECKING:
     from taskkb.ranking import Result
 
-SCHEMA_HEAD = "0003"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
+SCHEMA_HEAD = "0004"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
 
 
 def similar_by_id(

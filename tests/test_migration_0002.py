@@ -32,7 +32,8 @@ _TASK_COLS = ("id", "tree_id", "source", "category", "tags", "meta", "canonical_
               "source_xml", "content_hash", "from_stdin", "created_at", "updated_at")
 _OTHER = {
     "task_sources": "SELECT source, tree_id, task_id FROM task_sources",
-    "embeddings": "SELECT id, task_id, method, model_id, dim, vector, norm, seq FROM embeddings",
+    # Without the surrogate id, which migration 0004 drops (nothing refers to it).
+    "embeddings": "SELECT task_id, method, model_id, dim, vector, norm, seq FROM embeddings",
     "subtree_refs": "SELECT task_id, ref_id, resolved FROM subtree_refs",
     "removals": "SELECT id, task_id, seq FROM removals",
     "models": "SELECT id, name, dim, checksum, created_at FROM models",
@@ -127,7 +128,7 @@ def test_the_fixture_is_a_populated_0001_database() -> None:
     tasks = rows["tasks"]
     ids = [t[0] for t in tasks]
     assert len(tasks) >= 30 and seq > max(ids)  # the newest task was removed
-    assert {r[2] for r in rows["embeddings"]} == {"word", "typed", "sentence"}
+    assert {r[1] for r in rows["embeddings"]} == {"word", "typed", "sentence"}
     assert any(t[9] for t in tasks)  # from standard input
     assert any(r[2] for r in rows["subtree_refs"])  # a resolved sub-tree link
     assert rows["removals"]

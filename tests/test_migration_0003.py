@@ -47,7 +47,8 @@ def _rows(conn: sa.Connection) -> dict[str, list[dict[str, Any]]]:
     """Every row of every taskkb table, normalized, in a fixed order."""
     out = {}
     for table in _ORDER:
-        cols = [c["name"] for c in sa.inspect(conn).get_columns(table)]
+        cols = [c["name"] for c in sa.inspect(conn).get_columns(table)
+                if (table, c["name"]) != ("embeddings", "id")]  # 0004 drops it: nothing used it
         rows = conn.exec_driver_sql(f"SELECT {', '.join(cols)} FROM {table}").fetchall()
         out[table] = sorted(({c: _norm(table, c, v) for c, v in zip(cols, r, strict=True)}
                              for r in rows), key=repr)
@@ -125,7 +126,7 @@ def test_upgrade_of_the_0002_sqlite_fixture_is_lossless_and_goes_back(tmp_path: 
         with engine.connect() as conn:
             before = _rows(conn)
         result = upgrade(str(db))
-        assert (result.before, result.after) == ("0002", SCHEMA_HEAD) == ("0002", "0003")
+        assert (result.before, result.after) == ("0002", SCHEMA_HEAD)
         con = sqlite3.connect(db)
         assert con.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
         con.close()
@@ -140,7 +141,7 @@ def test_upgrade_of_the_0002_sqlite_fixture_is_lossless_and_goes_back(tmp_path: 
         with engine.connect() as conn:
             assert _rows(conn) == before
             assert "ix_tasks_source_tree_id" in _indexes(conn)
-        assert upgrade(str(db)).after == "0003"
+        assert upgrade(str(db)).after == SCHEMA_HEAD
         _check_store(url, before)
     finally:
         engine.dispose()
@@ -199,7 +200,7 @@ def test_upgrade_of_the_0002_fixture_on_postgresql_is_lossless_and_goes_back(
         assert {k: len(v) for k, v in before.items()} == {k: len(v) for k, v in raw.items()}
         assert len({t["content_hash"] for t in before["tasks"]}) == len(before["tasks"]) > 40
         result = upgrade(pg_database_url)
-        assert (result.before, result.after) == ("0002", "0003")
+        assert (result.before, result.after) == ("0002", SCHEMA_HEAD)
         with engine.connect() as conn:
             assert _rows(conn) == before
             assert "ix_tasks_source_tree_id" not in _indexes(conn)
@@ -223,7 +224,7 @@ def test_upgrade_of_the_0002_fixture_on_postgresql_is_lossless_and_goes_back(
             assert conn.exec_driver_sql(
                 "SELECT data_type FROM information_schema.columns WHERE table_name = 'tasks' "
                 "AND column_name = 'content_hash'").scalar() == "character varying"
-        assert upgrade(pg_database_url).after == "0003"
+        assert upgrade(pg_database_url).after == SCHEMA_HEAD
         _check_store(pg_database_url, before)
     finally:
         engine.dispose()

@@ -18,13 +18,14 @@ from sqlalchemy import (
     Integer,
     LargeBinary,
     MetaData,
+    PrimaryKeyConstraint,
     String,
     Table,
     TypeDecorator,
     UniqueConstraint,
 )
 
-SCHEMA_HEAD = "0003"
+SCHEMA_HEAD = "0004"
 """The newest migration this code knows; an up-to-date store is opened without Alembic."""
 
 NAMING_CONVENTION = {
@@ -142,7 +143,6 @@ read from standard input, ``tasks.from_stdin``) still holds its content."""
 embeddings = Table(
     "embeddings",
     metadata,
-    Column("id", Integer, primary_key=True),
     Column("task_id", Integer, ForeignKey("tasks.id", ondelete="CASCADE"), nullable=False),
     Column("method", String(32), nullable=False),
     Column("model_id", Integer, ForeignKey("models.id"), nullable=False),
@@ -150,12 +150,15 @@ embeddings = Table(
     Column("vector", LargeBinary, nullable=False),
     Column("norm", Float, nullable=False),
     Column("seq", BigInteger, nullable=False),
-    # (method, model, task) rather than (task, method, model): the same uniqueness, and the
-    # index also serves the keyset-paged scans of one (method, model) in task-id order.
-    UniqueConstraint("method", "model_id", "task_id"),
+    # (method, model, task) rather than (task, method, model): the key also serves the
+    # keyset-paged scans of one (method, model) in task-id order.
+    PrimaryKeyConstraint("method", "model_id", "task_id"),
     Index(None, "task_id"),
     Index(None, "method", "model_id", "seq"),
 )
+"""One vector per (method, model, task). Migration 0004 made that triple the primary key in
+place of a surrogate ``id`` that nothing read: on PostgreSQL each vector written drew a
+sequence value and went into one more index."""
 
 subtree_refs = Table(
     "subtree_refs",
