@@ -207,3 +207,29 @@ def test_copy_is_what_postgresql_uses(db_url: str) -> None:
         assert rows == ([(7, 3), (8, 3)] if took else [])
     finally:
         s.close()
+
+
+def test_lookups_by_lists_of_ids_and_hashes_find_exactly_those(store: Store) -> None:
+    """``_in`` (on PostgreSQL an array sent as its text, for ids and hashes): every value of
+    a list finds its row, values not stored find none, an empty list finds nothing, and a
+    value that is no hex digest falls back to the driver's array."""
+    from taskkb.store.schema import tasks
+    from taskkb.store.sql import _in, _pg_array_text
+
+    recs = [TaskRecord.from_tree(_tree(f"L{i}", f"Look{i}"), f"l{i}.xml") for i in range(7)]
+    outs = store.add_tasks(recs)
+    by_hash = {r.content_hash: o.task_id for r, o in zip(recs, outs, strict=True)}
+    hashes = [*by_hash, "0" * 64, "f" * 64]
+    ids = [*by_hash.values(), 10**9]
+    with store.engine.connect() as conn:
+        def ids_where(clause: sa.ColumnElement[bool]) -> set[int]:
+            return set(conn.execute(sa.select(tasks.c.id).where(clause)).scalars())
+
+        assert ids_where(_in(conn, tasks.c.content_hash, hashes)) == set(by_hash.values())
+        assert ids_where(_in(conn, tasks.c.id, ids)) == set(by_hash.values())
+        assert ids_where(_in(conn, tasks.c.id, [])) == set()
+        assert ids_where(_in(conn, tasks.c.content_hash, ["F" * 64, hashes[0]])) == {
+            by_hash[hashes[0]]}
+    assert _pg_array_text(tasks.c.content_hash.type, ["F" * 64]) is None
+    assert _pg_array_text(tasks.c.id.type, [3, 1]) == "{3,1}"
+    assert _pg_array_text(tasks.c.content_hash.type, ["0a"]) == '{"\\\\x0a"}'

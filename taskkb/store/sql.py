@@ -64,8 +64,27 @@ def _in(conn: Connection, column: Any, values: Sequence[Any]) -> sa.ColumnElemen
     if name == "postgresql":
         from sqlalchemy.dialects.postgresql import ARRAY
 
+        literal = _pg_array_text(column.type, values)
+        if literal is not None:
+            array = sa.cast(sa.bindparam(None, literal, type_=sa.Text), ARRAY(column.type))
+            return column == sa.any_(array)
         return column == sa.any_(sa.bindparam(None, list(values), type_=ARRAY(column.type)))
     return column.in_(values)
+
+
+_HEX = frozenset("0123456789abcdef")
+
+
+def _pg_array_text(kind: Any, values: Sequence[Any]) -> str | None:
+    """PostgreSQL's text form of an array of ids or of hashes (``{1,2}``,
+    ``{"\\x00ff",...}``), which the server parses: the driver's array dumper took
+    about 1 µs a value in Python, hashes converted to bytes first. None for other
+    types (and for a hash that is not lower-case hex)."""
+    if isinstance(kind, Integer):
+        return "{" + ",".join(str(int(v)) for v in values) + "}"
+    if isinstance(kind, HexDigest) and all(_HEX.issuperset(v) for v in values):
+        return "{" + ",".join(f'"\\\\x{v}"' for v in values) + "}"
+    return None
 
 
 def _chunks(items: Sequence[Any], size: int = _CHUNK) -> Iterator[Sequence[Any]]:
