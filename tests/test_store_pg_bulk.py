@@ -233,3 +233,26 @@ def test_lookups_by_lists_of_ids_and_hashes_find_exactly_those(store: Store) -> 
     assert _pg_array_text(tasks.c.content_hash.type, ["F" * 64]) is None
     assert _pg_array_text(tasks.c.id.type, [3, 1]) == "{3,1}"
     assert _pg_array_text(tasks.c.content_hash.type, ["0a"]) == '{"\\\\x0a"}'
+
+
+AWKWARD = ['a\tb\nc\\d"e\'f\r\x01 é ☃ 𝄞', "NULL", "", " padded ", "{a,b}", '\\"', "x,y"]
+
+
+def test_lookups_by_lists_of_awkward_strings_find_exactly_those(store: Store) -> None:
+    """Strings with quotes, backslashes, braces, commas, spaces, the word NULL, the empty
+    string and non-ASCII, as files and tree IDs: each list lookup finds their rows only."""
+    from taskkb.store.schema import task_sources
+    from taskkb.store.sql import _in
+
+    recs = [TaskRecord.from_tree(_tree(f"T{i}{v}", f"Odd{i}"), f"{v}") for i, v in
+            enumerate(AWKWARD)]
+    recs.append(TaskRecord.from_tree(_tree("Plain", "Plain"), "plain.xml"))
+    store.add_tasks(recs)
+    o = task_sources.c
+    with store.engine.connect() as conn:
+        got = conn.execute(sa.select(o.source, o.tree_id).where(
+            _in(conn, o.source, [*AWKWARD, "absent"]))).all()
+        assert sorted(got) == sorted((r.source, r.tree_id) for r in recs[:-1])
+        ids = [r.tree_id for r in recs[:3]]
+        got = conn.execute(sa.select(o.tree_id).where(_in(conn, o.tree_id, ids))).scalars()
+        assert sorted(got) == sorted(ids)

@@ -76,14 +76,23 @@ _HEX = frozenset("0123456789abcdef")
 
 
 def _pg_array_text(kind: Any, values: Sequence[Any]) -> str | None:
-    """PostgreSQL's text form of an array of ids or of hashes (``{1,2}``,
-    ``{"\\x00ff",...}``), which the server parses: the driver's array dumper took
-    about 1 µs a value in Python, hashes converted to bytes first. None for other
-    types (and for a hash that is not lower-case hex)."""
+    r"""PostgreSQL's text form of an array of ids, hashes or strings (``{1,2}``,
+    ``{"\\x00ff",...}``, ``{"a \"b\"",...}``), which the server parses: the driver's array
+    dumper took about 1 µs a value in Python, hashes converted to bytes first. A string is
+    quoted, each backslash and double quote in it escaped by a backslash (the rules of
+    array input). None for other types, for a hash that is not lower-case hex, and for a
+    string holding NUL (which PostgreSQL's text cannot: the driver says so)."""
     if isinstance(kind, Integer):
         return "{" + ",".join(str(int(v)) for v in values) + "}"
-    if isinstance(kind, HexDigest) and all(_HEX.issuperset(v) for v in values):
+    if isinstance(kind, HexDigest):
+        if not all(_HEX.issuperset(v) for v in values):
+            return None
         return "{" + ",".join(f'"\\\\x{v}"' for v in values) + "}"
+    if isinstance(kind, String):
+        if any("\0" in v for v in values):
+            return None
+        quoted = ('"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"' for v in values)
+        return "{" + ",".join(quoted) + "}"
     return None
 
 
