@@ -81,7 +81,7 @@ def _check(url: str) -> None:
             with engine.begin() as conn:
                 nxt = conn.exec_driver_sql(
                     "SELECT nextval(pg_get_serial_sequence('embeddings', 'id'))").scalar()
-            assert nxt > len(ids)
+            assert nxt == len(ids) + 1
         assert upgrade(url).after == SCHEMA_HEAD
         with engine.connect() as conn:
             assert _rows(conn)[0] == changed

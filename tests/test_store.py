@@ -338,9 +338,10 @@ def test_records_packed_by_the_caller_store_what_plain_ones_do(db_url: str) -> N
 
 
 def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url: str) -> None:
-    """The ids add_tasks returns (on SQLite taken from the AUTOINCREMENT sequence, without a
-    query) are the ids the rows got, by content hash: after removals, and when the sequence
-    was set back by hand (then they are looked up)."""
+    """The ids add_tasks returns (on SQLite read from the AUTOINCREMENT sequence, on
+    PostgreSQL drawn from the column's sequence before the COPY: without a lookup either
+    way) are the ids the rows got, by content hash: after removals, and when the sequence
+    was set by hand (on SQLite set back: then they are looked up)."""
     s = open_store(db_url)
 
     def check(recs: list[TaskRecord]) -> None:
@@ -355,6 +356,15 @@ def test_new_ids_are_the_rows_ids_after_removals_and_a_tampered_sequence(db_url:
         tx.remove_tasks(s.task_ids()[1:])
     check([record("b.xml", f"U{i}", "Place", f"Q{i}") for i in range(3)])
     assert s.task_ids()[1] == 4  # ids are never reused
+    from taskkb.store.schema import sources
+    from taskkb.store.sql import _insert_rows_with_ids
+
+    with s.engine.begin() as conn:  # the ids come without a lookup on both backends
+        made = _insert_rows_with_ids(conn, sources, [
+            {"hash": f"{i:064x}", "size": 1, "data": b"x"} for i in (7, 8, 9)])
+        got = dict(conn.execute(sa.select(sources.c.hash, sources.c.id).where(
+            sources.c.size == 1)).all())
+    assert made is not None and list(made) == [got[f"{i:064x}"] for i in (7, 8, 9)]
     if s.engine.dialect.name == "sqlite":
         with s.engine.begin() as conn:
             conn.exec_driver_sql("UPDATE sqlite_sequence SET seq = 1 WHERE name = 'tasks'")
@@ -660,6 +670,51 @@ def test_add_files_is_add_tasks_then_prune_sources(store: Store) -> None:
     assert [k[:2] for k in seen[True][-1][2]] == [("f1", "T"), ("f2", "X"), ("f4", "U")]
     with pytest.raises(ValueError), store.transaction() as tx:
         tx.add_files([], {"-": set()})
+
+
+def test_add_files_equals_add_tasks_then_prune_sources_on_random_batches(
+        tmp_path: Path) -> None:
+    """Twin stores, the same seeded random batches (files, standard input, repeated and
+    moving trees, files kept but not given, trees given but not kept, lookups in chunks of
+    1, 2 and 500): add_files on one, add_tasks then prune_sources on the other. Outcomes,
+    removed ids and every task, holding and removal row agree after every batch."""
+    import random
+
+    def rows(s: Store) -> tuple[list[Any], ...]:
+        with s.engine.connect() as conn:
+            return tuple(sorted(conn.exec_driver_sql(q).all()) for q in (
+                "SELECT id, tree_id, source, content_hash, from_stdin, source_id FROM tasks",
+                "SELECT source, tree_id, task_id FROM task_sources",
+                "SELECT task_id, seq FROM removals"))
+
+    files, tids, acts = [f"f{i}" for i in range(5)], list("ABCDEF"), list("PQRSTU")
+    for seed in range(12):
+        rnd = random.Random(seed)
+        a = open_store(f"sqlite:///{tmp_path / f'a{seed}.sqlite'}")
+        b = open_store(f"sqlite:///{tmp_path / f'b{seed}.sqlite'}")
+        try:
+            for _ in range(10):
+                recs = [record(rnd.choice([*files, "-"]), rnd.choice(tids), rnd.choice(acts))
+                        for _ in range(rnd.randint(0, 9))]
+                keep: dict[str, set[str]] = {}
+                for f in rnd.sample(files, rnd.randint(0, 5)):
+                    given = {r.tree_id for r in recs if r.source == f}
+                    ids = given | set(rnd.sample(tids, rnd.randint(0, 2)))
+                    if given and rnd.random() < 0.3:
+                        ids.discard(rnd.choice(sorted(given)))
+                    keep[f] = ids if rnd.random() < 0.7 else set(rnd.sample(tids, 2))
+                chunk = rnd.choice([1, 2, 500])
+                with a.transaction() as tx:
+                    tx._chunk = chunk
+                    got, removed = tx.add_files(recs, keep)
+                with b.transaction() as tx:
+                    tx._chunk = chunk
+                    want, removed_b = tx.add_tasks(recs), tx.prune_sources(keep)
+                assert (got, sorted(removed)) == (want, sorted(removed_b)), seed
+                assert rows(a) == rows(b), seed
+        finally:
+            a.close()
+            b.close()
 
 
 def test_remove_cascades(store: Store) -> None:

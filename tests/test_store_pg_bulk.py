@@ -231,6 +231,7 @@ def test_lookups_by_lists_of_ids_and_hashes_find_exactly_those(store: Store) -> 
         assert ids_where(_in(conn, tasks.c.content_hash, ["F" * 64, hashes[0]])) == {
             by_hash[hashes[0]]}
     assert _pg_array_text(tasks.c.content_hash.type, ["F" * 64]) is None
+    assert _pg_array_text(tasks.c.content_hash.type, ["abc"]) is None  # not whole bytes
     assert _pg_array_text(tasks.c.id.type, [3, 1]) == "{3,1}"
     assert _pg_array_text(tasks.c.content_hash.type, ["0a"]) == '{"\\\\x0a"}'
 

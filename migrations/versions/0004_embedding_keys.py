@@ -7,8 +7,9 @@ value and went into one more index: the primary key on ``id`` (docs/performance.
 21 December). The indexes on ``task_id`` (the cascade from ``tasks``) and on (method,
 model_id, seq) stay.
 
-Every vector, norm, dim and ``seq`` is kept; only the ``id`` numbers go (the downgrade
-numbers the rows again, in key order). On PostgreSQL the constraints change in place; on
+Every vector, norm, dim and ``seq`` is kept; only the ``id`` numbers go. The downgrade
+numbers the rows 1..n again (in key order on PostgreSQL, in the rows' order on SQLite), as
+the table's last column. On PostgreSQL the constraints change in place; on
 SQLite the table is copied (a batch migration), as 0002 copied ``tasks``. The upgrade runs
 in the one transaction that :func:`taskkb.store.upgrade` holds, so a process killed in the
 middle leaves the 0003 database as it was.

@@ -31,7 +31,8 @@ _PG_CHUNK = 100
 ``tasks`` rather than probe its unique index once the table held 20,000 rows (a scan's cost
 grows with the table, the probes' with the number of values), so every lookup of an ingest
 batch read the table; with 100 (and 300) it probes the index there (docs/performance.md,
-21 December)."""
+21 December; measured with the array as a bound array, before it was sent as text, which the
+planner reads as a shorter list and so favours the index more)."""
 
 
 def lookup_chunk(conn: Connection) -> int:
@@ -52,9 +53,10 @@ def _in(conn: Connection, column: Any, values: Sequence[Any]) -> sa.ColumnElemen
     """``column IN values`` with the values in one bound parameter.
 
     SQLite reads them from a JSON array (``json_each``), PostgreSQL from an array
-    (``= ANY``): the statement is then the same whatever the number of values, compiled and
-    cached once, where ``IN (?, ?, ...)`` is rendered anew for every list (a fifth of the
-    database time of an ingest). Other databases get the plain ``IN``.
+    (``= ANY``; ids, hashes and strings sent as the array's text, :func:`_pg_array_text`):
+    the statement is then the same whatever the number of values, compiled and cached once,
+    where ``IN (?, ?, ...)`` is rendered anew for every list (a fifth of the database time
+    of an ingest). Other databases get the plain ``IN``.
     """
     name = conn.dialect.name
     if name == "sqlite":
@@ -80,12 +82,13 @@ def _pg_array_text(kind: Any, values: Sequence[Any]) -> str | None:
     ``{"\\x00ff",...}``, ``{"a \"b\"",...}``), which the server parses: the driver's array
     dumper took about 1 µs a value in Python, hashes converted to bytes first. A string is
     quoted, each backslash and double quote in it escaped by a backslash (the rules of
-    array input). None for other types, for a hash that is not lower-case hex, and for a
-    string holding NUL (which PostgreSQL's text cannot: the driver says so)."""
+    array input). None for other types, for a hash that is not lower-case hex of whole
+    bytes, and for a string holding NUL (which PostgreSQL's text cannot: the driver says
+    so); those go through the driver, which refuses them as before."""
     if isinstance(kind, Integer):
         return "{" + ",".join(str(int(v)) for v in values) + "}"
     if isinstance(kind, HexDigest):
-        if not all(_HEX.issuperset(v) for v in values):
+        if not all(len(v) % 2 == 0 and _HEX.issuperset(v) for v in values):
             return None
         return "{" + ",".join(f'"\\\\x{v}"' for v in values) + "}"
     if isinstance(kind, String):
@@ -242,19 +245,18 @@ def _insert_rows_with_ids(conn: Connection, table: Table, rows: Sequence[Mapping
 
 
 def _reserve_ids(conn: Connection, table: Table, n: int) -> list[int] | None:
-    """``n`` new values of the sequence behind ``table.id`` on PostgreSQL (None when the
-    column has none). Each is handed out once, whatever other writers do at the same time,
-    as the column's default would; a rolled-back transaction leaves a gap, as it would."""
+    """``n`` new values of the sequence behind ``table.id`` on PostgreSQL, in one query
+    (None when the column has none). Each is handed out once, whatever other writers do at
+    the same time, as the column's default would; a rolled-back transaction leaves a gap, as
+    it would."""
     if "id" not in table.c:
         return None
-    found = conn.execute(
-        sa.text("SELECT pg_get_serial_sequence(:t, 'id')"), {"t": table.name}).scalar()
-    if found is None:
-        return None
     got = conn.execute(
-        sa.text("SELECT nextval(CAST(:s AS regclass)) FROM generate_series(1, :n)"),
-        {"s": found, "n": n})
-    return [int(i) for (i,) in got]
+        sa.text("SELECT nextval(pg_get_serial_sequence(:t, 'id')) FROM generate_series(1, :n)"),
+        {"t": table.name, "n": n}).scalars().all()
+    if not got or got[0] is None:  # no sequence: nextval(NULL) is NULL
+        return None
+    return [int(i) for i in got]
 
 
 def _insert_rows(conn: Connection, table: Table, rows: Sequence[Mapping[str, Any]]) -> None:

@@ -342,9 +342,10 @@ class Transaction(Reader):
             assert slot.values is not None
             slot.values["from_stdin"], slot.stdin_changed = slot.stdin, False
         if live:
-            # A plain executemany, then the ids from SQLite's sequence, else by content hash
-            # (unique): much faster than INSERT ... RETURNING in parameter order, which
-            # SQLite runs one row at a time.
+            # A plain executemany (COPY on PostgreSQL), the ids known without a query (drawn
+            # from PostgreSQL's sequence first, or read from SQLite's), else looked up by
+            # content hash (unique): much faster than INSERT ... RETURNING in parameter
+            # order, which SQLite runs one row at a time.
             made = _insert_rows_with_ids(self._conn, tasks, [slot.values or {} for slot in live])
             if made is not None:
                 for slot, task_id in zip(live, made, strict=True):
