@@ -14,7 +14,7 @@ from taskkb.plots import draw_heatmap, new_figure, save_figure
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from taskkb.experiments.paper import Corpus
+    from taskkb.experiments.paper_corpus import Corpus
     from taskkb.tree import Node
 
 COLORS = {"welding": "#d62728", "cooking": "#2ca02c", "packaging": "#1f77b4"}
