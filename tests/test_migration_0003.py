@@ -184,14 +184,22 @@ def _load_0002_into(url: str, rows: dict[str, list[tuple]], columns: dict[str, l
         engine.dispose()
 
 
-def test_upgrade_of_the_0002_fixture_on_postgresql_is_lossless_and_goes_back(
-        pg_database_url: str) -> None:
+def _fixture_rows() -> tuple[dict[str, list[tuple]], dict[str, list[str]]]:
+    """Every row of the fixture's tables, and their columns, as stored."""
     con = sqlite3.connect(f"file:{FIXTURE}?mode=ro", uri=True)
     raw, columns = {}, {}
-    for name in _ORDER:
-        columns[name] = [r[1] for r in con.execute(f"PRAGMA table_info({name})")]
-        raw[name] = con.execute(f"SELECT {', '.join(columns[name])} FROM {name}").fetchall()
-    con.close()
+    try:
+        for name in _ORDER:
+            columns[name] = [r[1] for r in con.execute(f"PRAGMA table_info({name})")]
+            raw[name] = con.execute(f"SELECT {', '.join(columns[name])} FROM {name}").fetchall()
+    finally:
+        con.close()
+    return raw, columns
+
+
+def test_upgrade_of_the_0002_fixture_on_postgresql_is_lossless_and_goes_back(
+        pg_database_url: str) -> None:
+    raw, columns = _fixture_rows()
     _load_0002_into(pg_database_url, raw, columns)
     engine = sa.create_engine(pg_database_url)
     try:

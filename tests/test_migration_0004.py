@@ -12,13 +12,20 @@ vectors through its own API. A kill -9 in the middle of an upgrade through 0004 
 from __future__ import annotations
 
 import shutil
-import sqlite3
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import sqlalchemy as sa
-from test_migration_0003 import _ORDER, FIXTURE, _load_0002_into, _migrate, _no_drift, _norm
+from test_migration_0002 import _check_sqlite_file
+from test_migration_0003 import (
+    _ORDER,
+    FIXTURE,
+    _fixture_rows,
+    _load_0002_into,
+    _migrate,
+    _no_drift,
+    _norm,
+)
 
 from taskkb.store import SCHEMA_HEAD, open_store, upgrade
 
@@ -140,24 +147,12 @@ def test_upgrade_of_a_populated_0003_sqlite_database_is_lossless_and_goes_back(
     finally:
         engine.dispose()
     _check(f"sqlite:///{db}")
-    con = sqlite3.connect(db)
-    try:
-        assert con.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
-        assert con.execute("PRAGMA foreign_key_check").fetchall() == []
-    finally:
-        con.close()
+    _check_sqlite_file(db)
 
 
 def test_upgrade_of_a_populated_0003_postgresql_database_is_lossless_and_goes_back(
         pg_database_url: str) -> None:
-    con = sqlite3.connect(f"file:{FIXTURE}?mode=ro", uri=True)
-    raw: dict[str, list[Any]] = {}
-    columns: dict[str, list[str]] = {}
-    for name in _ORDER:
-        columns[name] = [r[1] for r in con.execute(f"PRAGMA table_info({name})")]
-        raw[name] = con.execute(f"SELECT {', '.join(columns[name])} FROM {name}").fetchall()
-    con.close()
-    _load_0002_into(pg_database_url, raw, columns)
+    _load_0002_into(pg_database_url, *_fixture_rows())
     engine = sa.create_engine(pg_database_url)
     try:
         with engine.begin() as conn:

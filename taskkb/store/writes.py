@@ -149,11 +149,7 @@ class Transaction(Reader):
                 unread[source] = ids
             elif source not in unread:
                 stale.extend((source, tid, task) for tid, task in held.items() if tid not in ids)
-        for chunk in _chunks(list(unread), self._chunk):
-            o = task_sources.c
-            q = sa.select(o.source, o.tree_id, o.task_id).where(_in(self._conn, o.source, chunk))
-            stale.extend((r.source, r.tree_id, r.task_id) for r in self._conn.execute(q)
-                         if r.tree_id not in unread[r.source])
+        stale.extend(self._stale_keys(unread))
         return outcomes, self._forget(stale) if stale else []
 
     def _add(self, batch: Sequence[TaskRecord]
@@ -613,6 +609,12 @@ class Transaction(Reader):
         """:meth:`prune_source` for many files at once (one query per chunk of files)."""
         if STDIN_SOURCE in keep:
             raise ValueError("trees from standard input have no file to prune by")
+        stale = self._stale_keys(keep)
+        return self._forget(stale) if stale else []
+
+    def _stale_keys(self, keep: Mapping[str, Collection[str]]) -> list[tuple[str, str, int]]:
+        """The stored (file, tree ID, task id) holdings of these files whose tree IDs are not
+        kept (one query per chunk of files)."""
         o = task_sources.c
         wanted = {source: set(ids) for source, ids in keep.items()}
         stale: list[tuple[str, str, int]] = []
@@ -623,9 +625,7 @@ class Transaction(Reader):
                 for r in self._conn.execute(q)
                 if r.tree_id not in wanted[r.source]
             )
-        if not stale:
-            return []
-        return self._forget(stale)
+        return stale
 
     def _forget(self, stale: Sequence[tuple[str, str, int]]) -> list[int]:
         """Drop (source, tree ID) holdings; delete the tasks nothing holds any more."""
