@@ -65,7 +65,7 @@ def _kb(ctx: click.Context, **kwargs: Any):
     from taskkb.kb import KnowledgeBase
 
     root = ctx.find_root().obj
-    kb = KnowledgeBase(root["db"], index_kind=root["index_kind"], **kwargs)
+    kb = KnowledgeBase(root["db"], index_kind=root["index_kind"], lazy=True, **kwargs)
     ctx.call_on_close(kb.close)
     return kb
 

@@ -62,6 +62,44 @@ def stored_vector(kb: KnowledgeBase, task_id: int) -> np.ndarray:
     return vectors[0]
 
 
+def test_a_lazy_knowledge_base_opens_its_database_on_first_use(tmp_path: Path):
+    db = tmp_path / "kb.sqlite"
+    KnowledgeBase(db, lazy=True).close()  # never used: nothing opened, nothing made
+    assert not db.exists()
+    write_library(tmp_path / "lib", 5)
+    with KnowledgeBase(db, lazy=True, index_dir=tmp_path / "index") as kb:
+        assert kb.ingest([str(tmp_path / "lib")]).stored == 5
+    with KnowledgeBase(db, index_dir=tmp_path / "index") as kb:
+        assert kb.count() == 5
+
+
+def test_an_ingest_forks_its_workers_before_it_opens_the_database(tmp_path: Path):
+    """Through a lazy knowledge base (the CLI's), the worker processes start before this
+    process imports SQLAlchemy: they read files while it imports and opens the store."""
+    write_library(tmp_path / "lib", 30)
+    seen = tmp_path / "seen.txt"
+    script = textwrap.dedent(f"""
+        import sys
+        import taskkb.ingestion as ingestion
+        from taskkb.kb import KnowledgeBase
+
+        init = ingestion._init_worker
+        def noted(*args):
+            with open({str(seen)!r}, "a") as f:
+                f.write(str("sqlalchemy" in sys.modules) + "\\n")
+            init(*args)
+        ingestion._init_worker = noted
+        kb = KnowledgeBase({str(tmp_path / "kb.sqlite")!r}, lazy=True,
+                           index_dir={str(tmp_path / "index")!r})
+        assert "sqlalchemy" not in sys.modules
+        print(kb.ingest([{str(tmp_path / "lib")!r}], jobs=1).stored)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, check=True)
+    assert out.stdout.split() == ["30"]
+    assert seen.read_text().split() == ["False"]
+
+
 def test_ingest_dedup_and_similar(kb: KnowledgeBase, tmp_path: Path):
     write_library(tmp_path / "lib", 12)
     first = kb.ingest([str(tmp_path / "lib")])

@@ -124,6 +124,45 @@ def test_sqlite_connection_settings(tmp_path: Path) -> None:
 # -- migrations ---------------------------------------------------------------------------
 
 
+def test_checkpoint_behind_copies_the_log_into_the_file_while_the_store_is_open(
+        tmp_path: Path) -> None:
+    """After a commit, ``checkpoint_behind`` copies the write-ahead log into the database
+    file in a thread; without it the file stays as it was until the last connection closes
+    (a second connection is held open here, so closing the store is not that)."""
+    import sqlite3
+
+    sizes = {}
+    for behind in (False, True):
+        path = tmp_path / f"kb-{behind}.sqlite"
+        s = open_store(path)
+        holder = sqlite3.connect(path)
+        holder.execute("SELECT count(*) FROM tasks").fetchall()  # no snapshot kept after it
+        before = path.stat().st_size
+        s.add_tasks([record(f"f{i}.xml", f"T{i}", f"Act{i}", "Go") for i in range(300)])
+        if behind:
+            s.checkpoint_behind()
+            deadline = time.monotonic() + 30
+            while path.stat().st_size == before and time.monotonic() < deadline:
+                time.sleep(0.01)
+        s.close()
+        sizes[behind] = (before, path.stat().st_size)
+        # Nothing is lost either way: every task is read back through the held connection.
+        assert holder.execute("SELECT count(*) FROM tasks").fetchone()[0] == 300
+        holder.close()
+    assert sizes[False][1] == sizes[False][0]
+    assert sizes[True][1] > sizes[True][0]
+
+
+def test_checkpoint_behind_is_a_no_op_without_a_sqlite_file(db_url: str) -> None:
+    s = open_store(db_url)
+    s.add_tasks([record("a.xml", "A", "Go")])
+    s.checkpoint_behind()
+    assert (s._checkpointer is None) == (not db_url.startswith("sqlite"))
+    s.close()
+    assert s._checkpointer is None  # stopped by close
+    assert open_store(db_url).count() == 1
+
+
 def test_head_constant_matches_the_scripts() -> None:
     from alembic.script import ScriptDirectory
 

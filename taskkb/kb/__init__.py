@@ -93,6 +93,10 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         index_dir: where index files live (default: beside a SQLite file, else the user
             cache dir).
         methods: embedding methods by name, or ready method objects (for custom models).
+        lazy: open the database on first use rather than now. An ingest then starts its
+            worker processes before this process imports SQLAlchemy and opens the store
+            (a third of a second the workers spend reading files). Not for a knowledge base
+            that threads share before its first use.
     """
 
     def __init__(
@@ -102,10 +106,12 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         index_kind: Literal["flat", "hnsw"] = "flat",
         index_dir: str | Path | None = None,
         methods: Mapping[str, EmbeddingMethod] | None = None,
+        lazy: bool = False,
     ) -> None:
-        from taskkb.store import open_store
-
-        self.store: Store = open_store(db)
+        self._db = db
+        self._store: Store | None = None
+        if not lazy:
+            self._open_store()
         self.index_kind = index_kind
         self._index_dir = Path(index_dir) if index_dir else None
         self._methods: dict[str, EmbeddingMethod] = dict(methods or {})
@@ -113,9 +119,21 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         self._model_ids: dict[str, int] = {}  # method -> its model's row (rows never change)
         self._lexical: dict[str, LexicalIndex] = {}
 
+    @property
+    def store(self) -> Store:
+        """The store of this knowledge base (opened now if it was opened lazily)."""
+        return self._store if self._store is not None else self._open_store()
+
+    def _open_store(self) -> Store:
+        from taskkb.store import open_store
+
+        self._store = open_store(self._db)
+        return self._store
+
     def close(self) -> None:
         """Release the database connections."""
-        self.store.close()
+        if self._store is not None:
+            self._store.close()
 
     def __enter__(self) -> KnowledgeBase:
         return self
@@ -256,6 +274,10 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                 if pending or prune:
                     with self.store.transaction() as tx:
                         self._write_batch(tx, pending, methods, report, prune)
+                    self.store.checkpoint_behind()
+                    # FAISS is needed once every batch is written: imported after the first,
+                    # while any workers go on reading, rather than after the last.
+                    import taskkb.index  # noqa: F401
                 between_batches()
                 if progress is not None:
                     progress(len(batch))

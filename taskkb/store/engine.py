@@ -58,6 +58,14 @@ def display_url(url: str) -> str:
     return sa.engine.make_url(url).render_as_string(hide_password=True)
 
 
+def sqlite_file(url: sa.engine.URL) -> str | None:
+    """The path of a plain SQLite file database; None for any other (another backend, in
+    memory, or a URL with options: a ``file:`` URI, a read-only mode)."""
+    if url.get_backend_name() != "sqlite" or url.query or _sqlite_is_memory(url):
+        return None
+    return url.database
+
+
 def _sqlite_is_memory(url: sa.engine.URL) -> bool:
     return url.database in (None, "", ":memory:") or url.query.get("mode") == "memory"
 

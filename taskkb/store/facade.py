@@ -4,6 +4,7 @@ package; ``taskkb.store`` re-exports them on first use (see its docstring)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Callable, Iterator
@@ -25,6 +26,7 @@ from taskkb.store.engine import (
     make_engine,
     migrations_dir,
     resolve_url,
+    sqlite_file,
     upgrade,
 )
 from taskkb.store.reads import Reader
@@ -158,6 +160,46 @@ def _write(
     return _shortcut(method, "Transaction", run)
 
 
+class _Checkpointer:
+    """A thread that runs ``PRAGMA wal_checkpoint(PASSIVE)`` on request (see
+    :meth:`Store.checkpoint_behind`); requests made while one runs make one more run."""
+
+    def __init__(self, path: str) -> None:
+        self._path = path
+        self._wanted = threading.Event()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="taskkb-checkpoint",
+                                        daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        self._wanted.set()
+
+    def stop(self) -> None:
+        """Finish the checkpoint in progress (not the ones requested after it) and end."""
+        self._stopping = True
+        self._wanted.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        import sqlite3
+
+        conn = sqlite3.connect(self._path, isolation_level=None, check_same_thread=True)
+        try:
+            while True:
+                self._wanted.wait()
+                self._wanted.clear()
+                if self._stopping:
+                    return
+                # sqlite3 releases the GIL while SQLite copies; an error (the file gone,
+                # a disk full) is the next commit's or checkpoint's to report, not this
+                # thread's: the log stays whole, and nothing is lost.
+                with contextlib.suppress(sqlite3.Error):
+                    conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        finally:
+            conn.close()
+
+
 class Store:
     """The database behind a knowledge base. Use :func:`open_store` to get one.
 
@@ -171,6 +213,7 @@ class Store:
         self._writer = engine.execution_options(**{_WRITE: True})
         self.url = url
         self._pinned = threading.local()  # .reader: this thread's pinned snapshot
+        self._checkpointer: _Checkpointer | None = None
 
     @property
     def dialect(self) -> str:
@@ -195,8 +238,28 @@ class Store:
         return self._engine
 
     def close(self) -> None:
-        """Release every pooled connection."""
+        """Release every pooled connection (after any checkpoint in progress)."""
+        if self._checkpointer is not None:
+            self._checkpointer.stop()
+            self._checkpointer = None
         self._engine.dispose()
+
+    def checkpoint_behind(self) -> None:
+        """SQLite: copy the committed write-ahead log into the database file in a thread
+        of its own, while this one goes on (a bulk write calls it after each commit).
+
+        The checkpoint is SQLite's ``PASSIVE`` one, on a connection of the thread's own: it
+        takes no lock that a reader or the writer waits for, copies what no reader still
+        needs, and is simply done again later for the rest. Without it, the log of a large
+        write is copied when the last connection closes, or by the commit that passes
+        ``wal_autocheckpoint``, with this thread waiting. No-op on other databases and
+        in memory."""
+        if self._checkpointer is None:
+            path = sqlite_file(self._engine.url)
+            if path is None:
+                return
+            self._checkpointer = _Checkpointer(path)
+        self._checkpointer.request()
 
     def __enter__(self) -> Store:
         return self
