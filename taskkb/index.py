@@ -142,6 +142,12 @@ class _IdTable:
         return self._ids[at] == ids
 
 
+def load_faiss() -> None:
+    """Import FAISS now (0.1–0.15 s), at a moment when the CPU would otherwise wait, rather
+    than when the first index is made (this module imports it only where it is used)."""
+    import faiss  # noqa: F401
+
+
 class VectorIndex(_IdTable):
     """A FAISS index over unit vectors with database ids, plus each id's original norm."""
 

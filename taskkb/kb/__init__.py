@@ -275,9 +275,12 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                     with self.store.transaction() as tx:
                         self._write_batch(tx, pending, methods, report, prune)
                     self.store.checkpoint_behind()
-                    # FAISS is needed once every batch is written: imported after the first,
-                    # while any workers go on reading, rather than after the last.
-                    import taskkb.index  # noqa: F401
+                    if report.files == len(batch):
+                        # The index is made once every batch is written: FAISS is imported
+                        # after the first, while any workers go on reading.
+                        from taskkb.index import load_faiss
+
+                        load_faiss()
                 between_batches()
                 if progress is not None:
                     progress(len(batch))
