@@ -35,6 +35,9 @@ ANY_TASK = "SELECT 1 FROM tasks LIMIT 1"
 MODEL_ID = "SELECT id FROM models WHERE name = :name AND dim = :dim AND checksum = :checksum"
 VECTOR = ("SELECT vector FROM embeddings "
           "WHERE task_id = :task_id AND method = :method AND model_id = :model_id")
+VECTOR_PAGE = ("SELECT task_id, vector FROM embeddings "
+               "WHERE method = :method AND model_id = :model_id AND task_id > :after{since} "
+               "ORDER BY task_id LIMIT :limit")
 TERMS_ROW = ("SELECT t.tree_id, t.tree_json, s.data, t.meta FROM tasks AS t "
              "LEFT JOIN sources AS s ON s.id = t.source_id WHERE t.id = :task_id")
 _SUMMARIES = "SELECT id, tree_id, category, source, tags FROM tasks WHERE id IN ({marks})"
@@ -159,6 +162,18 @@ class Lookups:
         row = self._one(VECTOR, {"task_id": int(task_id), "method": method,
                                  "model_id": int(model_id)})
         return None if row is None else bytes(row[0])
+
+    def vector_page(self, method: str, model_id: int, after: int, limit: int,
+                    since: int = 0) -> list[tuple]:
+        """``(task_id, vector bytes)`` of the next ``limit`` vectors of a (method, model)
+        with task ids above ``after``, in id order; only those written after revision
+        ``since`` when it is set (see :meth:`taskkb.store.Reader.iter_embeddings`)."""
+        params = {"method": method, "model_id": int(model_id), "after": int(after),
+                  "limit": int(limit)}
+        if since:
+            params["since"] = int(since)
+        return self._run(VECTOR_PAGE.format(since=" AND seq > :since" if since else ""),
+                         params)
 
     def terms_row(self, task_id: int) -> TermsRow | None:
         """What a task's lexical terms are read from, or None for an unknown id."""

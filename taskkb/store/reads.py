@@ -290,19 +290,11 @@ class Reader:
 
         if batch <= 0:
             raise ValueError("batch must be positive")
-        e = embeddings.c
-        q = (
-            sa.select(e.task_id, e.vector)
-            .where(e.method == method, e.model_id == model_id)
-            .where(e.task_id > bindparam("after"))
-            .order_by(e.task_id)
-            .limit(batch)
-        )
-        if since:
-            q = q.where(e.seq > since)
+        # Through the driver's cursor (Lookups): half the time of SQLAlchemy's rows for a
+        # million vectors (docs/performance.md).
         last = int(after_id)
         while True:
-            rows = self._conn.execute(q, {"after": last}).all()
+            rows = self.lookups.vector_page(method, model_id, last, batch, since)
             if not rows:
                 return
             ids = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
