@@ -191,6 +191,35 @@ class VectorIndex(_IdTable):
         self._norms = np.concatenate([self._norms, norms])[order]
         self.max_id = max(self.max_id, int(ids.max()))
 
+    @classmethod
+    def from_chunks(cls, dim: int, kind: IndexKind,
+                    chunks: Iterable[tuple[np.ndarray, np.ndarray]]) -> VectorIndex:
+        """An index of ``(ids, vectors)`` chunks of new ids (a store's, read in pages): as
+        :meth:`add` of each, with the id table made once at the end rather than grown and
+        sorted again for each chunk (a third of the time at a million vectors)."""
+        index = cls(dim, kind)
+        id_parts: list[np.ndarray] = []
+        norm_parts: list[np.ndarray] = []
+        for ids, vectors in chunks:
+            if len(ids) == 0:
+                continue
+            ids = np.ascontiguousarray(ids, dtype=np.int64)
+            unit, norms = normalized(vectors)
+            if unit.shape[1] != dim:
+                raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {dim}")
+            index._faiss.add_with_ids(unit, ids)
+            id_parts.append(ids)
+            norm_parts.append(norms)
+        if id_parts:
+            all_ids = np.concatenate(id_parts)
+            all_norms = np.concatenate(norm_parts)
+            if len(all_ids) > 1 and not bool(np.all(all_ids[1:] > all_ids[:-1])):
+                order = np.argsort(all_ids, kind="stable")
+                all_ids, all_norms = all_ids[order], all_norms[order]
+            index._ids, index._norms = all_ids, all_norms
+            index.max_id = int(all_ids[-1])
+        return index
+
     def remove(self, ids: Iterable[int]) -> bool:
         """Remove ids; False when this kind of index cannot (HNSW: rebuild instead)."""
         wanted = np.fromiter(ids, dtype=np.int64)

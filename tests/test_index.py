@@ -181,3 +181,35 @@ def test_both_paths_agree_on_many_ties_and_a_zero_query(tmp_path: Path) -> None:
         else:
             same = [i for i in allowed if (i % 2 == 0) == (q is a)]  # id i: vectors[i - 1]
             assert x.ids.tolist() == same[:5]  # the lowest ids among the tied
+
+
+@pytest.mark.parametrize("kind", ["flat", "hnsw"])
+@pytest.mark.parametrize("shuffled", [False, True])
+def test_an_index_made_from_chunks_is_the_one_made_by_adding_them(kind: str,
+                                                                  shuffled: bool) -> None:
+    """``from_chunks`` (a rebuild's) and ``add`` chunk by chunk: the same ids, norms, vectors
+    and answers, whether the chunks come in id order (a store's pages) or not; and chunks
+    of the wrong width are refused as ``add`` refuses them."""
+    rng = np.random.default_rng(3)
+    ids = np.arange(1, 1001, dtype=np.int64) * 3
+    if shuffled:
+        rng.shuffle(ids)
+    vectors = rng.standard_normal((len(ids), 8)).astype(np.float32) * 5
+    chunks = [(ids[i:i + 97], vectors[i:i + 97]) for i in range(0, len(ids), 97)]
+    chunks.insert(2, (np.zeros(0, np.int64), np.zeros((0, 8), np.float32)))
+    added = VectorIndex(8, kind)
+    for chunk_ids, chunk in chunks:
+        added.add(chunk_ids, chunk)
+    made = VectorIndex.from_chunks(8, kind, iter(chunks))
+    assert len(made) == len(added) == len(ids) and made.max_id == added.max_id == 3000
+    assert np.array_equal(made._ids, added._ids) and np.array_equal(made._norms, added._norms)
+    probe = ids[::50]
+    assert np.array_equal(made.unit_vectors(probe), added.unit_vectors(probe))
+    queries = rng.standard_normal((5, 8)).astype(np.float32)
+    for a, b in zip(made.search(queries, 10, exclude=[int(ids[0])]),
+                    added.search(queries, 10, exclude=[int(ids[0])]), strict=True):
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.cosine, b.cosine)
+    with pytest.raises(ValueError, match="dim"):
+        VectorIndex.from_chunks(8, kind, [(np.array([1]), np.ones((1, 4), np.float32))])
+    empty = VectorIndex.from_chunks(8, kind, [])
+    assert len(empty) == 0 and empty.max_id == 0

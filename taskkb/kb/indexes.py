@@ -166,11 +166,10 @@ class IndexesMixin:
     def _rebuild(self, name: str, model_id: int, dim: int, path: Path | None) -> _LiveIndex:
         from taskkb.index import VectorIndex
 
-        index = VectorIndex(dim, self.index_kind)
         with self.store.snapshot() as r:
             revision = r.revision()
-            for ids, vectors in r.iter_embeddings(name, model_id):
-                index.add(ids, vectors)
+            index = VectorIndex.from_chunks(dim, self.index_kind,
+                                            r.iter_embeddings(name, model_id))
         return _LiveIndex(index, revision, model_id, path)
 
     def _catch_up(self, live: _LiveIndex, name: str) -> bool:
