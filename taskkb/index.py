@@ -196,7 +196,7 @@ class VectorIndex(_IdTable):
                     chunks: Iterable[tuple[np.ndarray, np.ndarray]]) -> VectorIndex:
         """An index of ``(ids, vectors)`` chunks of new ids (a store's, read in pages): as
         :meth:`add` of each, with the id table made once at the end rather than grown and
-        sorted again for each chunk (a third of the time at a million vectors)."""
+        sorted again for each chunk (0.55 of the time at a million vectors)."""
         index = cls(dim, kind)
         id_parts: list[np.ndarray] = []
         norm_parts: list[np.ndarray] = []

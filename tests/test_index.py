@@ -205,10 +205,11 @@ def test_an_index_made_from_chunks_is_the_one_made_by_adding_them(kind: str,
     assert np.array_equal(made._ids, added._ids) and np.array_equal(made._norms, added._norms)
     probe = ids[::50]
     assert np.array_equal(made.unit_vectors(probe), added.unit_vectors(probe))
-    queries = rng.standard_normal((5, 8)).astype(np.float32)
-    for a, b in zip(made.search(queries, 10, exclude=[int(ids[0])]),
-                    added.search(queries, 10, exclude=[int(ids[0])]), strict=True):
-        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.cosine, b.cosine)
+    if kind == "flat":  # (two HNSW graphs built apart may differ: FAISS builds in threads)
+        queries = rng.standard_normal((5, 8)).astype(np.float32)
+        for a, b in zip(made.search(queries, 10, exclude=[int(ids[0])]),
+                        added.search(queries, 10, exclude=[int(ids[0])]), strict=True):
+            assert np.array_equal(a.ids, b.ids) and np.array_equal(a.cosine, b.cosine)
     with pytest.raises(ValueError, match="dim"):
         VectorIndex.from_chunks(8, kind, [(np.array([1]), np.ones((1, 4), np.float32))])
     empty = VectorIndex.from_chunks(8, kind, [])

@@ -73,15 +73,15 @@ def test_a_lazy_knowledge_base_opens_its_database_on_first_use(tmp_path: Path):
         assert kb.count() == 5
 
 
-def test_an_ingest_forks_its_workers_before_it_opens_the_database(tmp_path: Path):
-    """Through a lazy knowledge base (the CLI's), the worker processes start before this
-    process imports SQLAlchemy: they read files while it imports and opens the store."""
+def test_the_cli_ingest_forks_its_workers_before_it_opens_the_database(tmp_path: Path):
+    """`taskkb ingest` (its knowledge base is lazy): the worker processes start before this
+    process imports SQLAlchemy; they read files while it imports and opens the store."""
     write_library(tmp_path / "lib", 30)
     seen = tmp_path / "seen.txt"
     script = textwrap.dedent(f"""
         import sys
         import taskkb.ingestion as ingestion
-        from taskkb.kb import KnowledgeBase
+        from taskkb.cli import main
 
         init = ingestion._init_worker
         def noted(*args):
@@ -89,15 +89,61 @@ def test_an_ingest_forks_its_workers_before_it_opens_the_database(tmp_path: Path
                 f.write(str("sqlalchemy" in sys.modules) + "\\n")
             init(*args)
         ingestion._init_worker = noted
-        kb = KnowledgeBase({str(tmp_path / "kb.sqlite")!r}, lazy=True,
-                           index_dir={str(tmp_path / "index")!r})
-        assert "sqlalchemy" not in sys.modules
-        print(kb.ingest([{str(tmp_path / "lib")!r}], jobs=1).stored)
+        sys.argv = ["taskkb", "--db", {str(tmp_path / "kb.sqlite")!r}, "ingest",
+                    {str(tmp_path / "lib")!r}, "--jobs", "1", "--json"]
+        try:
+            main()
+        except SystemExit as exc:
+            assert not exc.code, exc.code
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          timeout=300, check=True)
-    assert out.stdout.split() == ["30"]
+    assert json.loads(out.stdout)["stored"] == 30
     assert seen.read_text().split() == ["False"]
+
+
+def test_no_ingest_forks_beside_a_checkpoint_thread(tmp_path: Path):
+    """The thread that copies SQLite's log lives for one ingest: a second ingest in the same
+    process forks its workers with no other thread running."""
+    write_library(tmp_path / "a", 10, seed=1)
+    write_library(tmp_path / "b", 10, seed=2)
+    script = textwrap.dedent(f"""
+        import json, os, threading
+        from taskkb.kb import KnowledgeBase
+
+        at_fork = []
+        os.register_at_fork(before=lambda: at_fork.append(
+            sorted(t.name for t in threading.enumerate())))
+        with KnowledgeBase({str(tmp_path / "kb.sqlite")!r},
+                           index_dir={str(tmp_path / "index")!r}) as kb:
+            for lib in ("a", "b"):
+                kb.ingest([os.path.join({str(tmp_path)!r}, lib)], jobs=1, batch_size=3)
+            print(kb.count(), json.dumps(at_fork))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, check=True).stdout.split(" ", 1)
+    assert out[0] == "20"
+    forks = json.loads(out[1])
+    assert len(forks) >= 2 and all(names == ["MainThread"] for names in forks), forks
+
+
+def test_an_ingest_copies_the_log_into_the_database_file_as_it_goes(tmp_path: Path):
+    """With a second connection open (so that no close copies it), the database file holds
+    the ingest's batches once it returns: its thread copied the write-ahead log."""
+    import sqlite3
+
+    write_library(tmp_path / "lib", 40)
+    db = tmp_path / "kb.sqlite"
+    with KnowledgeBase(db, index_dir=tmp_path / "index") as kb:
+        assert kb.count() == 0
+        holder = sqlite3.connect(db)
+        holder.execute("SELECT count(*) FROM tasks").fetchall()
+        before = db.stat().st_size
+        assert kb.ingest([str(tmp_path / "lib")], batch_size=5).stored == 40
+        grown = db.stat().st_size
+    assert grown > before
+    assert holder.execute("SELECT count(*) FROM tasks").fetchone()[0] == 40
+    holder.close()
 
 
 def test_ingest_dedup_and_similar(kb: KnowledgeBase, tmp_path: Path):

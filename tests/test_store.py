@@ -124,26 +124,36 @@ def test_sqlite_connection_settings(tmp_path: Path) -> None:
 # -- migrations ---------------------------------------------------------------------------
 
 
-def test_checkpoint_behind_copies_the_log_into_the_file_while_the_store_is_open(
+def _checkpoint_threads() -> list[str]:
+    import threading
+
+    return [t.name for t in threading.enumerate() if t.name == "taskkb-checkpoint"]
+
+
+def test_checkpoints_behind_copy_the_log_into_the_file_while_the_store_is_open(
         tmp_path: Path) -> None:
-    """After a commit, ``checkpoint_behind`` copies the write-ahead log into the database
-    file in a thread; without it the file stays as it was until the last connection closes
-    (a second connection is held open here, so closing the store is not that)."""
+    """Asked after a commit, the block's thread copies the write-ahead log into the database
+    file; without it the file stays as it was until the last connection closes (a second
+    connection is held open here, so closing the store is not that). The thread ends with
+    the block."""
     import sqlite3
 
     sizes = {}
     for behind in (False, True):
-        path = tmp_path / f"kb-{behind}.sqlite"
+        path = tmp_path / f"kb #{behind}?.sqlite"  # characters a file: URI must quote
         s = open_store(path)
         holder = sqlite3.connect(path)
         holder.execute("SELECT count(*) FROM tasks").fetchall()  # no snapshot kept after it
         before = path.stat().st_size
         s.add_tasks([record(f"f{i}.xml", f"T{i}", f"Act{i}", "Go") for i in range(300)])
         if behind:
-            s.checkpoint_behind()
-            deadline = time.monotonic() + 30
-            while path.stat().st_size == before and time.monotonic() < deadline:
-                time.sleep(0.01)
+            with s.checkpoints_behind() as checkpoint:
+                assert _checkpoint_threads() == ["taskkb-checkpoint"]
+                checkpoint()
+                deadline = time.monotonic() + 30
+                while path.stat().st_size == before and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            assert _checkpoint_threads() == []
         s.close()
         sizes[behind] = (before, path.stat().st_size)
         # Nothing is lost either way: every task is read back through the held connection.
@@ -151,16 +161,24 @@ def test_checkpoint_behind_copies_the_log_into_the_file_while_the_store_is_open(
         holder.close()
     assert sizes[False][1] == sizes[False][0]
     assert sizes[True][1] > sizes[True][0]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".sqlite") == [
+        "kb #False?.sqlite", "kb #True?.sqlite"]  # no other file made by the thread
 
 
-def test_checkpoint_behind_is_a_no_op_without_a_sqlite_file(db_url: str) -> None:
+def test_checkpoints_behind_do_nothing_without_a_sqlite_file(db_url: str) -> None:
     s = open_store(db_url)
-    s.add_tasks([record("a.xml", "A", "Go")])
-    s.checkpoint_behind()
-    assert (s._checkpointer is None) == (not db_url.startswith("sqlite"))
+    with s.checkpoints_behind() as checkpoint:
+        s.add_tasks([record("a.xml", "A", "Go")])
+        checkpoint()
+        assert len(_checkpoint_threads()) == (1 if db_url.startswith("sqlite") else 0)
+    assert _checkpoint_threads() == []
     s.close()
-    assert s._checkpointer is None  # stopped by close
     assert open_store(db_url).count() == 1
+    memory = open_store("sqlite://")
+    with memory.checkpoints_behind() as checkpoint:
+        checkpoint()
+        assert _checkpoint_threads() == []
+    memory.close()
 
 
 def test_head_constant_matches_the_scripts() -> None:

@@ -27,7 +27,7 @@ from taskkb.tree import Tree
 
 if TYPE_CHECKING:
     from taskkb.encoders.identity import ModelIdentity
-    from taskkb.ingestion import PreparedTree
+    from taskkb.ingestion import PreparedFile, PreparedTree
     from taskkb.lexical import LexicalIndex
     from taskkb.methods import EmbeddingMethod
     from taskkb.store import AddOutcome, Store, StoredTask, Transaction
@@ -83,6 +83,33 @@ def _collector_paused() -> Iterator[Callable[[], None]]:
             gc.enable()
 
 
+def _pending_of(
+    batch: Sequence[tuple[PreparedFile, Mapping[str, ModelIdentity]]],
+    labels: Mapping[str, Mapping[str, Any]], category: str | None, tags: tuple[str, ...],
+    report: IngestReport,
+) -> tuple[list[_Pending], dict[str, set[str]]]:
+    """A batch of prepared files as the trees to write, with each file's category and tags
+    (given, else from its manifest), and the tree IDs each read file now holds (the rest
+    leave it); rejected files go into the report."""
+    pending: list[_Pending] = []
+    prune: dict[str, set[str]] = {}
+    for got, models in batch:
+        report.files += 1
+        if got.error is not None:
+            report.rejected.append({"file": got.name, "reason": got.error})
+            continue
+        label = labels.get(os.path.realpath(got.name)) if labels and got.has_path else None
+        cat = category if category is not None else (label or {}).get("category")
+        file_tags = tags or tuple((label or {}).get("tags", ()))
+        for tree in got.trees:
+            meta = {"main": tree.tree_id == got.main_tree_id, "format": got.format}
+            pending.append(_Pending(tree, models, got.name, got.text, got.packed, cat,
+                                    file_tags, meta))
+        if got.has_path:
+            prune[got.name] = {t.tree_id for t in got.trees}
+    return pending, prune
+
+
 class KnowledgeBase(IndexesMixin, QueriesMixin):
     """Behavior trees, their embeddings and the indexes over them.
 
@@ -108,6 +135,8 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
         methods: Mapping[str, EmbeddingMethod] | None = None,
         lazy: bool = False,
     ) -> None:
+        if lazy and db is not None and "://" not in os.fspath(db):
+            db = os.path.abspath(os.path.expanduser(os.fspath(db)))  # the cwd of now
         self._db = db
         self._store: Store | None = None
         if not lazy:
@@ -250,47 +279,37 @@ class KnowledgeBase(IndexesMixin, QueriesMixin):
                                  chunk_size=min(batch_size, DEFAULT_CHUNK), ahead=batch_size,
                                  work=work)
         files = ((got, chunk.models) for chunk in chunks for got in chunk.files)
-        # closing(): the worker processes end with the last batch, not when the generator
-        # is garbage-collected (and at once on an error).
-        with contextlib.closing(chunks), _collector_paused() as between_batches:
-            while batch := list(itertools.islice(files, batch_size)):
-                pending: list[_Pending] = []
-                prune: dict[str, set[str]] = {}
-                for got, models in batch:
-                    report.files += 1
-                    if got.error is not None:
-                        report.rejected.append({"file": got.name, "reason": got.error})
-                        continue
-                    label = (labels.get(os.path.realpath(got.name)) if labels and got.has_path
-                             else None)
-                    cat = category if category is not None else (label or {}).get("category")
-                    file_tags = tags or tuple((label or {}).get("tags", ()))
-                    for tree in got.trees:
-                        meta = {"main": tree.tree_id == got.main_tree_id, "format": got.format}
-                        pending.append(_Pending(tree, models, got.name, got.text,
-                                                got.packed, cat, file_tags, meta))
-                    if got.has_path:
-                        prune[got.name] = {t.tree_id for t in got.trees}
-                if pending or prune:
-                    with self.store.transaction() as tx:
-                        self._write_batch(tx, pending, methods, report, prune)
-                    self.store.checkpoint_behind()
-                    if report.files == len(batch):
-                        # The index is made once every batch is written: FAISS is imported
-                        # after the first, while any workers go on reading.
-                        from taskkb.index import load_faiss
+        # The checkpoint thread lives for this call only: it ends before the next ingest
+        # forks its workers (and it copies the log while the index is made, below).
+        behind = contextlib.ExitStack()
+        checkpoint: Callable[[], None] | None = None
+        with behind:
+            # closing(): the worker processes end with the last batch, not when the
+            # generator is garbage-collected (and at once on an error).
+            with contextlib.closing(chunks), _collector_paused() as between_batches:
+                while batch := list(itertools.islice(files, batch_size)):
+                    pending, prune = _pending_of(batch, labels, category, tags, report)
+                    if pending or prune:
+                        with self.store.transaction() as tx:
+                            self._write_batch(tx, pending, methods, report, prune)
+                        if checkpoint is None:
+                            checkpoint = behind.enter_context(self.store.checkpoints_behind())
+                            # The index is made once every batch is written: FAISS is imported
+                            # after the first, while any workers go on reading.
+                            from taskkb.index import load_faiss
 
-                        load_faiss()
-                between_batches()
-                if progress is not None:
-                    progress(len(batch))
-        report.unresolved = self.store.unresolved_refs()
-        for name in methods:
-            self.sync_index(name, save=True)
-        # Always, even when nothing changed: a re-run of an ingest killed after its last
-        # batch but before this merge finds only duplicates, and must still finish the merge
-        # (a cheap revision check when the lexical indexes are current).
-        self.sync_lexical_if_built()
+                            load_faiss()
+                        checkpoint()
+                    between_batches()
+                    if progress is not None:
+                        progress(len(batch))
+            report.unresolved = self.store.unresolved_refs()
+            for name in methods:
+                self.sync_index(name, save=True)
+            # Always, even when nothing changed: a re-run of an ingest killed after its last
+            # batch but before this merge finds only duplicates, and must still finish the
+            # merge (a cheap revision check when the lexical indexes are current).
+            self.sync_lexical_if_built()
         return report
 
     def _library(self, tx: Transaction, wanted: set[str], batch: Mapping[str, Tree]) -> dict:

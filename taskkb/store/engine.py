@@ -58,12 +58,16 @@ def display_url(url: str) -> str:
     return sa.engine.make_url(url).render_as_string(hide_password=True)
 
 
-def sqlite_file(url: sa.engine.URL) -> str | None:
-    """The path of a plain SQLite file database; None for any other (another backend, in
-    memory, or a URL with options: a ``file:`` URI, a read-only mode)."""
-    if url.get_backend_name() != "sqlite" or url.query or _sqlite_is_memory(url):
+def sqlite_file(engine: Engine) -> str | None:
+    """The absolute path of the file a plain SQLite engine opens (the standard library's
+    driver); None for any other (another backend or driver, in memory, or a URL with
+    options: a ``file:`` URI, a read-only mode)."""
+    url = engine.url
+    if (url.get_backend_name() != "sqlite" or url.get_driver_name() != "pysqlite"
+            or url.query or _sqlite_is_memory(url)):
         return None
-    return url.database
+    (path, *_), _ = engine.dialect.create_connect_args(url)
+    return os.path.abspath(path)
 
 
 def _sqlite_is_memory(url: sa.engine.URL) -> bool:

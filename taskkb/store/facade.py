@@ -162,7 +162,7 @@ def _write(
 
 class _Checkpointer:
     """A thread that runs ``PRAGMA wal_checkpoint(PASSIVE)`` on request (see
-    :meth:`Store.checkpoint_behind`); requests made while one runs make one more run."""
+    :meth:`Store.checkpoints_behind`); requests made while one runs make one more run."""
 
     def __init__(self, path: str) -> None:
         self._path = path
@@ -176,28 +176,32 @@ class _Checkpointer:
         self._wanted.set()
 
     def stop(self) -> None:
-        """Finish the checkpoint in progress (not the ones requested after it) and end."""
+        """Finish the checkpoint in progress (not one requested but not begun) and end."""
         self._stopping = True
         self._wanted.set()
         self._thread.join()
 
     def _run(self) -> None:
         import sqlite3
+        from urllib.parse import quote
 
-        conn = sqlite3.connect(self._path, isolation_level=None, check_same_thread=True)
-        try:
-            while True:
-                self._wanted.wait()
-                self._wanted.clear()
-                if self._stopping:
-                    return
-                # sqlite3 releases the GIL while SQLite copies; an error (the file gone,
-                # a disk full) is the next commit's or checkpoint's to report, not this
-                # thread's: the log stays whole, and nothing is lost.
-                with contextlib.suppress(sqlite3.Error):
-                    conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
-        finally:
-            conn.close()
+        # An error (the file gone, a disk full) is the next commit's or checkpoint's to
+        # report, not this thread's: the log stays whole, and nothing is lost. The file is
+        # opened read-write, never created ("mode=rw").
+        with contextlib.suppress(sqlite3.Error):
+            conn = sqlite3.connect(f"file:{quote(self._path)}?mode=rw", uri=True,
+                                   isolation_level=None)
+            try:
+                while True:
+                    self._wanted.wait()
+                    self._wanted.clear()
+                    if self._stopping:
+                        return
+                    # sqlite3 releases the GIL while SQLite copies.
+                    with contextlib.suppress(sqlite3.Error):
+                        conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+            finally:
+                conn.close()
 
 
 class Store:
@@ -213,7 +217,7 @@ class Store:
         self._writer = engine.execution_options(**{_WRITE: True})
         self.url = url
         self._pinned = threading.local()  # .reader: this thread's pinned snapshot
-        self._checkpointer: _Checkpointer | None = None
+        self._file = sqlite_file(engine)
 
     @property
     def dialect(self) -> str:
@@ -238,28 +242,29 @@ class Store:
         return self._engine
 
     def close(self) -> None:
-        """Release every pooled connection (after any checkpoint in progress)."""
-        if self._checkpointer is not None:
-            self._checkpointer.stop()
-            self._checkpointer = None
+        """Release every pooled connection."""
         self._engine.dispose()
 
-    def checkpoint_behind(self) -> None:
-        """SQLite: copy the committed write-ahead log into the database file in a thread
-        of its own, while this one goes on (a bulk write calls it after each commit).
+    @contextmanager
+    def checkpoints_behind(self) -> Iterator[Callable[[], None]]:
+        """SQLite: a function that asks a thread of the block's own to copy the committed
+        write-ahead log into the database file, while the caller goes on (a bulk write calls
+        it after each commit). The thread ends with the block, after the copy in progress.
 
-        The checkpoint is SQLite's ``PASSIVE`` one, on a connection of the thread's own: it
-        takes no lock that a reader or the writer waits for, copies what no reader still
-        needs, and is simply done again later for the rest. Without it, the log of a large
-        write is copied when the last connection closes, or by the commit that passes
-        ``wal_autocheckpoint``, with this thread waiting. No-op on other databases and
-        in memory."""
-        if self._checkpointer is None:
-            path = sqlite_file(self._engine.url)
-            if path is None:
-                return
-            self._checkpointer = _Checkpointer(path)
-        self._checkpointer.request()
+        The copy is SQLite's ``PASSIVE`` checkpoint, on a connection of the thread's own:
+        it takes no lock that a reader or the writer waits for, copies what no reader still
+        needs, and what it leaves is copied later (by the next one, a commit past
+        ``wal_autocheckpoint``, or the last connection's close). Without it, a large write's
+        log is copied by those, with the writer waiting. On other databases, in memory and
+        for SQLite URLs with options, the function does nothing."""
+        if self._file is None:
+            yield lambda: None
+            return
+        worker = _Checkpointer(self._file)
+        try:
+            yield worker.request
+        finally:
+            worker.stop()
 
     def __enter__(self) -> Store:
         return self
