@@ -368,6 +368,27 @@ def test_manifest_rule_for_several_files(tmp_path: Path) -> None:
     assert both != ident.manifest_checksum([("b.parquet", b), ("a.npy", a)])
 
 
+def test_a_manifest_checksum_is_cached_under_the_manifest_itself(
+    tmp_path: Path, _cache_dir: Path
+) -> None:
+    """Computed once (the same as the rule's), then served from the cache: the entry's key
+    is the manifest's text, so a changed file makes a new key rather than a stale hit."""
+    a, b = tmp_path / "a.npy", tmp_path / "b.parquet"
+    a.write_bytes(b"first")
+    b.write_bytes(b"second")
+    named = [("a.npy", a), ("b.parquet", b)]
+    assert ident.manifest_checksum(named) == manifest_sha(named)
+    cache_file = _cache_dir / "checksums.json"
+    data = json.loads(cache_file.read_text())
+    [key] = [k for k in data["files"] if k.startswith("manifest:")]
+    assert key == "manifest:" + "".join(f"{sha256_file(p)}  {n}\n" for n, p in named)
+    data["files"][key]["sha256"] = "1" * 64  # served from here from now on
+    cache_file.write_text(json.dumps(data))
+    assert ident.manifest_checksum(named) == "1" * 64
+    b.write_bytes(b"changed")
+    assert ident.manifest_checksum(named) == manifest_sha(named) != "1" * 64
+
+
 # --- user mistakes ---------------------------------------------------------------------------
 
 

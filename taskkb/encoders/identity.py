@@ -21,7 +21,6 @@ cache is plain JSON and is never unpickled.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import re
@@ -131,6 +130,8 @@ def _write_cache(path: Path, entries: dict[str, dict[str, Any]]) -> None:
 
 
 def _hash_file(path: Path) -> str:
+    import hashlib  # (here: a process that finds every checksum cached loads no OpenSSL)
+
     with open(path, "rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 
@@ -144,6 +145,16 @@ def file_sha256_many(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
     """SHA-256 hex of each file, reading and writing the cache file at most once."""
     cache_path = cache_dir() / CACHE_FILE
     entries = _read_cache(cache_path)
+    digests, dirty = _file_digests(paths, entries)
+    if dirty:
+        _write_cache(cache_path, entries)
+    return digests
+
+
+def _file_digests(paths: Iterable[str | os.PathLike[str]], entries: dict[str, dict[str, Any]]
+                  ) -> tuple[list[str], bool]:
+    """Each file's digest from ``entries`` while (path, size, mtime_ns) match, else read
+    and put there; and whether ``entries`` changed."""
     digests: list[str] = []
     dirty = False
     for p in paths:
@@ -165,20 +176,42 @@ def file_sha256_many(paths: Iterable[str | os.PathLike[str]]) -> list[str]:
         entries[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
         digests.append(digest)
         dirty = True
-    if dirty:
-        _write_cache(cache_path, entries)
-    return digests
+    return digests, dirty
+
+
+_MANIFEST_KEY = "manifest:"  # a cache key: this prefix and the manifest's text itself
 
 
 def manifest_checksum(named_files: Sequence[tuple[str, str | os.PathLike[str]]]) -> str:
-    """Checksum of a model stored as ``(name, path)`` files, by the rule in the module doc."""
+    """Checksum of a model stored as ``(name, path)`` files, by the rule in the module doc.
+
+    The manifest's own digest is cached too, under the manifest's text (so it is never
+    stale): a process that finds everything cached hashes nothing and loads no OpenSSL."""
     if not named_files:
         raise ModelError("a model needs at least one weight file")
-    digests = file_sha256_many(path for _, path in named_files)
+    cache_path = cache_dir() / CACHE_FILE
+    entries = _read_cache(cache_path)
+    digests, dirty = _file_digests((path for _, path in named_files), entries)
     if len(named_files) == 1:
-        return digests[0]
-    manifest = "".join(f"{d}  {name}\n" for (name, _), d in zip(named_files, digests, strict=True))
-    return hashlib.sha256(manifest.encode("utf-8")).hexdigest()
+        checksum = digests[0]
+    else:
+        manifest = "".join(f"{d}  {name}\n"
+                           for (name, _), d in zip(named_files, digests, strict=True))
+        raw = manifest.encode("utf-8")
+        key = _MANIFEST_KEY + manifest
+        entry = entries.get(key)
+        if entry is not None and entry["size"] == len(raw):
+            checksum = entry["sha256"]
+        else:
+            import hashlib
+
+            checksum = hashlib.sha256(raw).hexdigest()
+            entries.pop(key, None)
+            entries[key] = {"size": len(raw), "mtime_ns": 0, "sha256": checksum}
+            dirty = True
+    if dirty:
+        _write_cache(cache_path, entries)
+    return checksum
 
 
 def directory_files(root: str | os.PathLike[str]) -> list[tuple[str, Path]]:

@@ -14,7 +14,6 @@ bytes. A file that does not match its header, or the model, is ignored (and writ
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -123,6 +122,8 @@ def build_table(words: Sequence[str], width: int = WIDTH) -> np.ndarray | None:
 def write_table(path: Path, table: np.ndarray, count: int, width: int = WIDTH) -> None:
     """Save the table for a vocabulary of ``count`` words (atomically); skipped when the
     cache directory cannot be written."""
+    import hashlib  # (here: a query that only names the model loads no OpenSSL)
+
     from taskkb.encoders.identity import write_cache_file
 
     body = table.tobytes()
@@ -135,6 +136,8 @@ def read_table(path: Path, count: int, all_words: Callable[[], list[str]]
                ) -> SortedVocabulary | None:
     """The vocabulary of ``count`` words from its saved table (memory-mapped), or None when
     the file is absent, unreadable, or not exactly what :func:`write_table` wrote."""
+    import hashlib
+
     import numpy as np
 
     try:
