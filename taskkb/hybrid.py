@@ -16,8 +16,7 @@ query with no lexical match gets the dense answers).
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -33,8 +32,7 @@ POOL = 100
 """Candidates taken from each signal (at least; ``RERANK_POOL * k`` when larger)."""
 
 
-@dataclass(frozen=True)
-class Fused:
+class Fused(NamedTuple):
     """One answer of the fusion, with each signal's part."""
 
     task_id: int

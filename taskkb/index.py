@@ -19,7 +19,7 @@ import os
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -47,8 +47,7 @@ class Manifest:
     version: int = MANIFEST_VERSION
 
 
-@dataclass(frozen=True)
-class Hits:
+class Hits(NamedTuple):
     """Search results for one query, best first."""
 
     ids: np.ndarray  # int64

@@ -15,7 +15,7 @@ import os
 import re
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 _INT = re.compile(r"[0-9]{1,18}")
 
@@ -26,8 +26,7 @@ _CHOICES = {"index": ("flat",), "method": ("word", "hybrid"),
             "measure": ("angular", "magnitude"), "dense": ("word",)}
 
 
-@dataclass(frozen=True)
-class QuickQuestion:
+class QuickQuestion(NamedTuple):
     """A ``similar --id`` command line the quick path may answer."""
 
     db: str | None

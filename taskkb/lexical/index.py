@@ -4,9 +4,8 @@ queried by cosine, saved to and loaded from its files."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -31,8 +30,7 @@ from taskkb.lexical.segments import (
 )
 
 
-@dataclass(frozen=True)
-class QueryVector:
+class QueryVector(NamedTuple):
     """A query's TF-IDF vector: term columns (sorted) and their weights (unit norm).
 
     ``unknown`` counts the query's terms that no stored task has.
