@@ -179,11 +179,7 @@ class VectorIndex(_IdTable):
         """Add vectors under database ids (ids new to the index)."""
         if len(ids) == 0:
             return
-        ids = np.ascontiguousarray(ids, dtype=np.int64)
-        unit, norms = normalized(vectors)
-        if unit.shape[1] != self.dim:
-            raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {self.dim}")
-        self._faiss.add_with_ids(unit, ids)
+        ids, norms = self._feed(ids, vectors)
         all_ids = np.concatenate([self._ids, ids])
         order = np.argsort(all_ids, kind="stable")
         self._ids = all_ids[order]
@@ -202,11 +198,7 @@ class VectorIndex(_IdTable):
         for ids, vectors in chunks:
             if len(ids) == 0:
                 continue
-            ids = np.ascontiguousarray(ids, dtype=np.int64)
-            unit, norms = normalized(vectors)
-            if unit.shape[1] != dim:
-                raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {dim}")
-            index._faiss.add_with_ids(unit, ids)
+            ids, norms = index._feed(ids, vectors)
             id_parts.append(ids)
             norm_parts.append(norms)
         if id_parts:
@@ -218,6 +210,16 @@ class VectorIndex(_IdTable):
             index._ids, index._norms = all_ids, all_norms
             index.max_id = int(all_ids[-1])
         return index
+
+    def _feed(self, ids: np.ndarray, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Give FAISS the unit vectors under their ids; the ids (int64) and the original
+        norms, for the id table (:meth:`add` and :meth:`from_chunks` keep it)."""
+        ids = np.ascontiguousarray(ids, dtype=np.int64)
+        unit, norms = normalized(vectors)
+        if unit.shape[1] != self.dim:
+            raise ValueError(f"vectors of dim {unit.shape[1]} into an index of dim {self.dim}")
+        self._faiss.add_with_ids(unit, ids)
+        return ids, norms
 
     def remove(self, ids: Iterable[int]) -> bool:
         """Remove ids; False when this kind of index cannot (HNSW: rebuild instead)."""

@@ -58,7 +58,7 @@ def display_url(url: str) -> str:
     return sa.engine.make_url(url).render_as_string(hide_password=True)
 
 
-def sqlite_file(engine: Engine) -> str | None:
+def sqlite_file_of(engine: Engine) -> str | None:
     """The absolute path of the file a plain SQLite engine opens (the standard library's
     driver); None for any other (another backend or driver, in memory, or a URL with
     options: a ``file:`` URI, a read-only mode)."""

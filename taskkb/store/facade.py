@@ -26,7 +26,7 @@ from taskkb.store.engine import (
     make_engine,
     migrations_dir,
     resolve_url,
-    sqlite_file,
+    sqlite_file_of,
     upgrade,
 )
 from taskkb.store.reads import Reader
@@ -217,7 +217,7 @@ class Store:
         self._writer = engine.execution_options(**{_WRITE: True})
         self.url = url
         self._pinned = threading.local()  # .reader: this thread's pinned snapshot
-        self._file = sqlite_file(engine)
+        self._file = sqlite_file_of(engine)
 
     @property
     def dialect(self) -> str:
