@@ -612,20 +612,31 @@ def test_a_damaged_file_that_looks_whole_is_refused(tmp_path: Path, damage: str)
         LexicalIndex.load(path)
 
 
+def _zipf_docs(seed: int, n: int = 400) -> list[tuple[int, dict[str, float]]]:
+    """Zipf-like documents: the first terms are in most rows, the last in few."""
+    rng = np.random.default_rng(seed)
+    terms = [f"w{i}" for i in range(40)]
+    docs = [(i, {t: float(rng.integers(1, 5)) for j, t in enumerate(terms)
+                 if rng.random() < 1 / (1 + j)}) for i in range(1, n)]
+    return [(i, d or {"w0": 1.0}) for i, d in docs]
+
+
+def _numpy_only(index: LexicalIndex) -> LexicalIndex:
+    """The index scored by ``np.add.at`` alone: no kernel, no dense column."""
+    index.main._dense, index.main.compiled = {}, False
+    return index
+
+
 def test_dense_columns_score_bit_for_bit_as_the_scatter() -> None:
-    """After its first query a segment keeps its frequent terms' columns dense; the scores
-    are the same floats as the scatter's, and the one-shot first query builds nothing."""
+    """Without the compiled kernel, a segment keeps its frequent terms' columns dense after
+    its first query; the scores are the same floats as the scatter's, and the one-shot
+    first query builds nothing."""
     from taskkb.lexical import segments
 
-    rng = np.random.default_rng(7)
-    terms = [f"w{i}" for i in range(40)]
-    # Zipf-like: the first terms are in most rows, the last in few.
-    docs = [(i, {t: float(rng.integers(1, 5)) for j, t in enumerate(terms)
-                 if rng.random() < 1 / (1 + j)}) for i in range(1, 400)]
-    docs = [(i, d or {"w0": 1.0}) for i, d in docs]
+    docs = _zipf_docs(7)
     index = LexicalIndex.build(docs)
-    sparse = LexicalIndex.build(docs)
-    sparse.main._dense = {}
+    index.main.compiled = False
+    sparse = _numpy_only(LexicalIndex.build(docs))
     queries = [index.query(dict(docs[j][1])) for j in range(0, 399, 7)]
     first = index.scores(queries[0])
     assert index.main._dense is None  # a single query: nothing built
@@ -637,3 +648,48 @@ def test_dense_columns_score_bit_for_bit_as_the_scatter() -> None:
     df = np.diff(index.main.indptr)
     assert all(df[c] * segments.DENSE_SHARE >= len(index) for c in dense)
     assert {int(c) for c in np.flatnonzero(df * segments.DENSE_SHARE >= len(index))} == set(dense)
+
+
+def test_compiled_kernel_scores_bit_for_bit_as_numpy() -> None:
+    """From its second query a segment adds columns with SciPy's kernel (here, where it
+    passes its probe): every score is the same float as ``np.add.at``'s, with and without
+    a delta segment, and the best rows are the same."""
+    from taskkb.lexical.kernel import column_adder
+
+    if column_adder() is None:
+        pytest.skip("SciPy's kernel differs from numpy here (or is missing): numpy is used")
+    docs = _zipf_docs(11, 3000)
+    index = LexicalIndex.build(docs)
+    slow = _numpy_only(LexicalIndex.build(docs))
+    queries = [index.query(dict(docs[j][1])) for j in range(0, 2999, 37)]
+    for q in queries:
+        assert np.array_equal(index.scores(q), slow.scores(q))
+        assert all(np.array_equal(a, b) for a, b in zip(index.search(q, 10, exclude=[5]),
+                                                        slow.search(q, 10, exclude=[5]),
+                                                        strict=True))
+    assert index.main.scoring()[0] is not None and index.main._dense is None
+    more = [(i, {"w0": 2.0, "w3": 1.0, "late": 3.0}) for i in range(3000, 3100)]
+    changed = index.updated(more)
+    slow_changed = _numpy_only(slow.updated(more))
+    slow_changed.delta.compiled = False
+    assert not changed.alone
+    for q in [changed.query({"w0": 1.0, "late": 1.0, "w7": 2.0}), *queries[:5]]:
+        assert np.array_equal(changed.scores(q), slow_changed.scores(q))
+
+
+def test_kernel_probe_refuses_a_fused_multiply_add(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A kernel that rounds ``acc + f * tf`` once (a fused multiply-add, as a compiler may
+    make it where the processor has one) differs from numpy in the last bit of some sums:
+    the probe refuses it, and queries use numpy."""
+    from scipy.sparse import _sparsetools
+
+    from taskkb.lexical import kernel
+
+    def fused(n_row, n_col, ap, rows, tf, x, acc):
+        acc[rows] = (acc[rows].astype(np.float64)
+                     + np.float64(x[0]) * tf.astype(np.float64)).astype(np.float32)
+
+    monkeypatch.setattr(_sparsetools, "csc_matvec", fused)
+    monkeypatch.setattr(kernel, "_checked", False)
+    monkeypatch.setattr(kernel, "_adder", None)
+    assert kernel.column_adder() is None

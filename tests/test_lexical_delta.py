@@ -65,7 +65,8 @@ def assert_same_as_built(index: LexicalIndex, docs: dict[int, dict[str, float]],
     """``index`` answers as ``LexicalIndex.build`` of ``docs`` does (bit for bit), and as
     the numpy oracle (to float32 precision)."""
     built = LexicalIndex.build(sorted(docs.items()), revision=index.revision)
-    built.main._dense = {}  # built: scored by scatter alone; index: by dense columns too
+    # built: scored by np.add.at alone; index: by the compiled kernel after its first query
+    built.main._dense, built.main.compiled = {}, False
     assert index.ids.tolist() == built.ids.tolist() == sorted(docs)
     assert len(index) == len(docs) and index.postings == built.postings
     assert list(index.vocab) == list(built.vocab)

@@ -389,14 +389,15 @@ class LexicalIndex:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
         terms' postings, one column at a time (a row occurs once in a column), in each
         segment; each row's sum is made in the same (term) order whichever segment holds
-        it, then divided by its norm. ``np.add.at`` adds a column in one pass (a third of
-        the time of ``acc[rows] += ...``, which gathers, adds and scatters; the same sums,
-        bit for bit)."""
+        it, then divided by its norm. A column is added in one pass (:meth:`_Segment.
+        add_column`): by the compiled kernel of :mod:`taskkb.lexical.kernel` once the
+        segment has answered a query, else by ``np.add.at`` (a third of the time of
+        ``acc[rows] += ...``, which gathers, adds and scatters); the same sums, bit for
+        bit, either way."""
         v, m, d = self._view, self.main, self.delta
         acc = np.zeros(len(m.ids), dtype=np.float32)
         acc_d = np.zeros(len(d.ids), dtype=np.float32)
-        indptr, rows, tf = m.indptr, m.rows, m.tf
-        dense = m.dense_columns()
+        adder, dense = m.scoring()
         part = np.empty(len(m.ids) if dense else 0, dtype=np.float32)
         cols = q.columns
         # Each term's factor (as float32: the same as one at a time) and main column.
@@ -404,20 +405,11 @@ class LexicalIndex:
         main_cols = (cols if v.g_main is None else v.g_main[cols]).tolist()
         for col, f, c in zip(cols.tolist(), factors, main_cols, strict=True):
             if c >= 0:
-                column = dense.get(c)
-                if column is not None:
-                    # The same float32 products and sums (a row without the term adds
-                    # an exact 0): the scores are bit for bit those of the scatter.
-                    np.multiply(column, f, out=part)
-                    acc += part
-                else:
-                    lo, hi = int(indptr[c]), int(indptr[c + 1])
-                    np.add.at(acc, rows[lo:hi], f * tf[lo:hi])
+                m.add_column(acc, c, f, adder, dense, part)
             if v.g_delta is not None:
                 c = int(v.g_delta[col])
                 if c >= 0:
-                    lo, hi = int(d.indptr[c]), int(d.indptr[c + 1])
-                    np.add.at(acc_d, d.rows[lo:hi], f * d.tf[lo:hi])
+                    d.add_column(acc_d, c, f, adder if d.compiled else None)
         if v.main_pos is None:
             return np.divide(acc, v.norm, dtype=np.float64)  # float32 -> float64 is exact
         out = np.zeros(len(v.ids), dtype=np.float64)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from taskkb.lexical.kernel import ColumnAdder, column_adder
 from taskkb.lexical.matrix import _by_column
 
 
@@ -60,8 +61,9 @@ def _tf(counts: np.ndarray) -> np.ndarray:
 
 DENSE_SHARE = 8
 """A term in at least 1/DENSE_SHARE of a segment's rows has its column kept dense as well
-(once the segment has answered a second query): scoring it is then two passes over a row
-array instead of a scatter per posting, several times faster for such terms."""
+where the compiled kernel is not used (once the segment has answered a second query):
+scoring it is then two passes over a row array instead of ``np.add.at`` per posting,
+several times faster for such terms."""
 DENSE_BUDGET = 64 << 20
 """Bytes of dense columns per segment at most (the most frequent terms first)."""
 
@@ -99,7 +101,8 @@ class _Segment:
         self._memo: dict[str, int] = {}
         self._by_row: tuple[np.ndarray, np.ndarray] | None = None
         self._dense: dict[int, np.ndarray] | None = None
-        self._scored = 0
+        self._scored = 0  # queries answered, counted up to 2 (see scoring)
+        self.compiled = True  # may use the compiled kernel (tests compare without it)
         self._dense_lock = threading.Lock()
 
     @classmethod
@@ -125,15 +128,24 @@ class _Segment:
         self._memo[term] = found
         return found
 
+    def scoring(self) -> tuple[ColumnAdder | None, dict[int, np.ndarray]]:
+        """How this segment adds a query's columns: from its second query on, the compiled
+        kernel (:func:`~taskkb.lexical.kernel.column_adder`) or, where there is none, its
+        dense columns (:meth:`dense_columns`); before that (a one-shot query), neither:
+        ``np.add.at``. The same floats every way."""
+        if self._scored < 2:
+            self._scored += 1
+            if self._scored < 2:
+                return None, {}
+        adder = column_adder() if self.compiled else None
+        return (adder, {}) if adder is not None else (None, self.dense_columns())
+
     def dense_columns(self) -> dict[int, np.ndarray]:
         """Column -> tf of every row (float32, 0 where the term is absent) for the terms in
-        at least 1/:data:`DENSE_SHARE` of the rows, within :data:`DENSE_BUDGET`; empty
-        until the second call (a one-shot query does not pay for building them)."""
+        at least 1/:data:`DENSE_SHARE` of the rows, within :data:`DENSE_BUDGET` (made on
+        the first call)."""
         if self._dense is not None:
             return self._dense
-        self._scored += 1
-        if self._scored < 2:
-            return {}
         with self._dense_lock:
             if self._dense is None:
                 n = len(self.ids)
@@ -148,6 +160,24 @@ class _Segment:
                     dense[c] = column
                 self._dense = dense
         return self._dense
+
+    def add_column(self, acc: np.ndarray, c: int, f: np.float32,
+                   adder: ColumnAdder | None = None,
+                   dense: dict[int, np.ndarray] | None = None,
+                   part: np.ndarray | None = None) -> None:
+        """``acc += f * tf`` of column ``c`` over this segment's rows (float32: a product,
+        then a sum, per row), as :meth:`scoring` said: by its dense form (a row without the
+        term adds an exact 0), the kernel, or ``np.add.at``."""
+        column = dense.get(c) if dense else None
+        if column is not None:
+            np.multiply(column, f, out=part)
+            acc += part
+            return
+        lo, hi = int(self.indptr[c]), int(self.indptr[c + 1])
+        if adder is not None:
+            adder(acc, self.rows[lo:hi], self.tf[lo:hi], f)
+        else:
+            np.add.at(acc, self.rows[lo:hi], f * self.tf[lo:hi])
 
     def by_row(self) -> tuple[np.ndarray, np.ndarray]:
         """Where each row's postings are: ``(starts, positions)``, row ``r``'s postings

@@ -1,0 +1,72 @@
+"""The compiled loop of a lexical query: ``acc[rows] += f * tf`` for one term's postings.
+
+numpy's ``np.add.at`` does it at 2 to 3 ns a posting, plus a product array and some 10 µs
+a call; a tree's query at 100,000 tasks has some 60 terms and a million postings. SciPy's
+CSC matrix-vector product (``csc_matvec`` of ``scipy.sparse._sparsetools``, the loop behind
+``csc_array @ x``) does the same sum in C++ over a column's rows and tf, at about 1 ns a
+posting and no temporary: one column of a matrix with one column, times the term's factor.
+
+It is used only where it gives the same floats as numpy: a product rounded to float32, then
+a sum rounded to float32, per posting. A compiler may fuse the two into one multiply-add
+(one rounding) where the processor has it, which would change the last bit of some scores;
+so :func:`column_adder` checks the kernel against ``np.add.at`` on a probe the first time it
+is asked, and answers None (numpy it is) if they differ in any bit, or if SciPy does not
+have the function as expected. Importing ``scipy.sparse`` costs 0.1-0.2 s, so a segment asks
+for the kernel from its second query on (a one-shot command's single query is numpy's).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+ColumnAdder = Callable[[np.ndarray, np.ndarray, np.ndarray, np.float32], None]
+"""``add(acc, rows, tf, f)``: ``acc[rows] += f * tf`` (float32; the rows distinct)."""
+
+_lock = threading.Lock()
+_checked = False
+_adder: ColumnAdder | None = None
+
+
+def column_adder() -> ColumnAdder | None:
+    """SciPy's kernel as a :data:`ColumnAdder`, once it has been checked bit for bit
+    against ``np.add.at``; None when it is missing or differs."""
+    global _checked, _adder
+    if not _checked:
+        with _lock:
+            if not _checked:
+                _adder = _checked_adder()
+                _checked = True
+    return _adder
+
+
+def _checked_adder() -> ColumnAdder | None:
+    try:
+        from scipy.sparse import _sparsetools
+
+        matvec = _sparsetools.csc_matvec
+    except (ImportError, AttributeError):
+        return None
+
+    def add(acc: np.ndarray, rows: np.ndarray, tf: np.ndarray, f: np.float32) -> None:
+        if len(rows):
+            matvec(len(acc), 1, np.array([0, len(rows)], dtype=rows.dtype), rows, tf,
+                   np.array([f], dtype=np.float32), acc)
+
+    rng = np.random.default_rng(0)
+    for index_type in (np.int32, np.int64):
+        acc = rng.random(4096, dtype=np.float32) * 100
+        rows = np.sort(rng.choice(len(acc), 3000, replace=False)).astype(index_type)
+        tf = 1 + np.log(rng.integers(1, 9, len(rows)).astype(np.float32))
+        f = np.float32(rng.random() * 3)
+        want = acc.copy()
+        np.add.at(want, rows, f * tf)
+        try:
+            add(acc, rows, tf, f)
+        except (TypeError, ValueError):
+            return None
+        if want.tobytes() != acc.tobytes():
+            return None
+    return add
