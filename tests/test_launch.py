@@ -106,12 +106,12 @@ def test_an_id_no_task_can_have_is_a_usage_error(db: Path, task_id: str) -> None
 
 
 def test_answers_without_click_or_sqlalchemy(db: Path) -> None:
-    """Nor FAISS, the knowledge base, or hashlib (OpenSSL: the model's checksums are
-    cached)."""
+    """Nor FAISS, the knowledge base, hashlib (OpenSSL: the model's checksums are cached),
+    or SciPy (a segment's first query is numpy's: taskkb.lexical.kernel)."""
     code = ("import sys; from taskkb.launch import main; "
             f"sys.argv = ['taskkb', '--db', {str(db)!r}, 'similar', '--id', '5']; main(); "
-            "print(sorted(m for m in ('click', 'sqlalchemy', 'faiss', 'taskkb.kb', 'hashlib') "
-            "if m in sys.modules))")
+            "print(sorted(m for m in ('click', 'sqlalchemy', 'faiss', 'taskkb.kb', 'hashlib', "
+            "'scipy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=True).stdout
     assert out.splitlines()[-1] == "[]"

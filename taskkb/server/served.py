@@ -192,6 +192,10 @@ class ServedKB:
         for name in methods:  # the model itself (a word method loads its vectors lazily)
             self.kb.method(name).embed_text(["warm up"])
         self.catch_up(methods, lexical)
+        if lexical:  # SciPy's kernel, imported and checked (0.1-0.2 s) before the first query
+            from taskkb.lexical.kernel import column_adder
+
+            column_adder()
 
     def index_revisions(self) -> dict[str, int]:
         """The store revision each pinned index reflects (``lexical``: its tree profile)."""
