@@ -22,8 +22,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-ColumnAdder = Callable[[np.ndarray, np.ndarray, np.ndarray, np.float32], None]
-"""``add(acc, rows, tf, f)``: ``acc[rows] += f * tf`` (float32; the rows distinct)."""
+ColumnAdder = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                        np.ndarray], None]
+"""``add(acc, indptr, rows, tf, columns, factors)``: for each column ``c`` in turn (with its
+float32 factor ``f``), ``acc[rows[lo:hi]] += f * tf[lo:hi]`` over its postings ``lo:hi =
+indptr[c]:indptr[c + 1]`` (float32; a column's rows distinct)."""
 
 _lock = threading.Lock()
 _checked = False
@@ -50,10 +53,17 @@ def _checked_adder() -> ColumnAdder | None:
     except (ImportError, AttributeError):
         return None
 
-    def add(acc: np.ndarray, rows: np.ndarray, tf: np.ndarray, f: np.float32) -> None:
-        if len(rows):
-            matvec(len(acc), 1, np.array([0, len(rows)], dtype=rows.dtype), rows, tf,
-                   np.array([f], dtype=np.float32), acc)
+    def add(acc: np.ndarray, indptr: np.ndarray, rows: np.ndarray, tf: np.ndarray,
+            columns: np.ndarray, factors: np.ndarray) -> None:
+        n = len(acc)
+        span = np.zeros(2, dtype=rows.dtype)  # one column's [0, length)
+        x = np.zeros(1, dtype=np.float32)  # its factor
+        starts, ends = indptr[columns].tolist(), indptr[columns + 1].tolist()
+        for lo, hi, f in zip(starts, ends, factors.tolist(), strict=True):
+            if hi > lo:
+                span[1] = hi - lo
+                x[0] = f
+                matvec(n, 1, span, rows[lo:hi], tf[lo:hi], x, acc)
 
     rng = np.random.default_rng(0)
     for index_type in (np.int32, np.int64):
@@ -62,9 +72,11 @@ def _checked_adder() -> ColumnAdder | None:
         tf = 1 + np.log(rng.integers(1, 9, len(rows)).astype(np.float32))
         f = np.float32(rng.random() * 3)
         want = acc.copy()
-        np.add.at(want, rows, f * tf)
+        np.add.at(want, rows[:1000], f * tf[:1000])
+        np.add.at(want, rows[1000:], f * tf[1000:])
+        indptr = np.array([0, 1000, 1000, len(rows)], dtype=np.int64)
         try:
-            add(acc, rows, tf, f)
+            add(acc, indptr, rows, tf, np.array([0, 1, 2]), np.array([f, f, f], np.float32))
         except (TypeError, ValueError):
             return None
         if want.tobytes() != acc.tobytes():

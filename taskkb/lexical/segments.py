@@ -162,21 +162,17 @@ class _Segment:
         return self._dense
 
     def add_column(self, acc: np.ndarray, c: int, f: np.float32,
-                   adder: ColumnAdder | None = None,
                    dense: dict[int, np.ndarray] | None = None,
                    part: np.ndarray | None = None) -> None:
         """``acc += f * tf`` of column ``c`` over this segment's rows (float32: a product,
-        then a sum, per row), as :meth:`scoring` said: by its dense form (a row without the
-        term adds an exact 0), the kernel, or ``np.add.at``."""
+        then a sum, per row), without the kernel: by its dense form when there is one (a
+        row without the term adds an exact 0), else by ``np.add.at``."""
         column = dense.get(c) if dense else None
         if column is not None:
             np.multiply(column, f, out=part)
             acc += part
-            return
-        lo, hi = int(self.indptr[c]), int(self.indptr[c + 1])
-        if adder is not None:
-            adder(acc, self.rows[lo:hi], self.tf[lo:hi], f)
         else:
+            lo, hi = int(self.indptr[c]), int(self.indptr[c + 1])
             np.add.at(acc, self.rows[lo:hi], f * self.tf[lo:hi])
 
     def by_row(self) -> tuple[np.ndarray, np.ndarray]:
