@@ -606,7 +606,7 @@ def _best_rows(s: np.ndarray, k: int) -> np.ndarray:
             above = np.flatnonzero(s >= t)
             if len(above) >= k:  # the k-th best is at least t: every answer is here
                 rows = above
-            t /= 4
+            t /= 2  # halved: a pass more at times, a much smaller partition after
     if rows is None:
         rows = np.flatnonzero(s > 0)
     if len(rows) > k:
