@@ -15,13 +15,16 @@ made and the ids of the main rows they replaced or removed (tombstones). The wei
 stored: idf and row norms are derived from all live rows, so a catch-up after a few writes
 merges them into the delta and writes that small file, and answers are exactly those of an
 index built from scratch. A delta larger than :data:`FOLD_FRACTION` of the main segment is
-folded into a new main file. A query touches only its own terms' postings. Answering needs
-numpy only (the main file is memory-mapped); ``scipy`` is used to build and merge.
+folded into a new main file. A query touches only its own terms' postings. A one-shot
+answer needs numpy only (the main file is memory-mapped); ``scipy`` is used to build and
+merge, and by a long-running process to add each query term's postings
+(:mod:`~taskkb.lexical.kernel`, from a segment's second query on, checked against numpy).
 
 The package: :mod:`~taskkb.lexical.index` (:class:`LexicalIndex`, its queries, save and
 load), :mod:`~taskkb.lexical.segments` (the postings in memory),
-:mod:`~taskkb.lexical.files` (the file format) and :mod:`~taskkb.lexical.matrix` (count
-matrices, the TF-IDF formula). The names below are re-exported from them: a test that
+:mod:`~taskkb.lexical.files` (the file format), :mod:`~taskkb.lexical.matrix` (count
+matrices, the TF-IDF formula) and :mod:`~taskkb.lexical.kernel` (the compiled loop of a
+query). The names below are re-exported from them: a test that
 changes :data:`FOLD_FRACTION` sets it on :mod:`taskkb.lexical.index`, where it is read.
 """
 
