@@ -668,6 +668,10 @@ def test_compiled_kernel_scores_bit_for_bit_as_numpy() -> None:
                                                         slow.search(q, 10, exclude=[5]),
                                                         strict=True))
     assert index.main.scoring()[0] is not None and index.main._dense is None
+    other = LexicalIndex.build(docs)
+    other.main.tf = other.main.tf.astype(np.float64)  # a type the kernel was not checked with
+    other.scores(queries[0])
+    assert not other.main.takes_kernel and other.main.scoring()[0] is None
     more = [(i, {"w0": 2.0, "w3": 1.0, "late": 3.0}) for i in range(3000, 3100)]
     changed = index.updated(more)
     slow_changed = _numpy_only(slow.updated(more))

@@ -389,11 +389,11 @@ class LexicalIndex:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
         terms' postings, one column at a time (a row occurs once in a column), in each
         segment; each row's sum is made in the same (term) order whichever segment holds
-        it, then divided by its norm. A column is added in one pass (:meth:`_Segment.
-        add_column`): by the compiled kernel of :mod:`taskkb.lexical.kernel` once the
-        segment has answered a query, else by ``np.add.at`` (a third of the time of
-        ``acc[rows] += ...``, which gathers, adds and scatters); the same sums, bit for
-        bit, either way."""
+        it, then divided by its norm. A column is added in one pass: by the compiled kernel
+        of :mod:`taskkb.lexical.kernel` once the segment has answered a query, else by
+        :meth:`_Segment.add_column` (``np.add.at``, a third of the time of ``acc[rows] +=
+        ...``, which gathers, adds and scatters, or a dense column); the same sums, bit for
+        bit, every way."""
         v, m, d = self._view, self.main, self.delta
         acc = np.zeros(len(m.ids), dtype=np.float32)
         acc_d = np.zeros(len(d.ids), dtype=np.float32)
@@ -414,7 +414,7 @@ class LexicalIndex:
         if v.g_delta is not None:
             delta_cols = v.g_delta[cols]
             held = delta_cols >= 0
-            if adder is not None and d.compiled:
+            if adder is not None and d.takes_kernel:
                 adder(acc_d, d.indptr, d.rows, d.tf, delta_cols[held], factors[held])
             else:
                 for f, c in zip(factors[held], delta_cols[held].tolist(), strict=True):

@@ -137,8 +137,16 @@ class _Segment:
             self._scored += 1
             if self._scored < 2:
                 return None, {}
-        adder = column_adder() if self.compiled else None
+        adder = column_adder() if self.takes_kernel else None
         return (adder, {}) if adder is not None else (None, self.dense_columns())
+
+    @property
+    def takes_kernel(self) -> bool:
+        """Whether the compiled kernel may add this segment's columns: allowed, and its
+        postings of the types the kernel was checked with (int32 or int64 rows, float32
+        tf)."""
+        return (self.compiled and self.tf.dtype == np.float32
+                and self.rows.dtype in (np.int32, np.int64))
 
     def dense_columns(self) -> dict[int, np.ndarray]:
         """Column -> tf of every row (float32, 0 where the term is absent) for the terms in
