@@ -583,6 +583,7 @@ def _main_file_layout(raw: bytes) -> tuple[int, dict[str, int]]:
                               ("<i8", "<i8", "<i4", "<f4", "<f4", "<f8", "<i8", "<i8", "<i4",
                                "<i8"),
                               head["lengths"], strict=True):
+        at += -at % 8  # each array starts aligned (files.ALIGN)
         offsets[name] = at
         at += np.dtype(dtype).itemsize * n
     return vocab_at, offsets
@@ -668,17 +669,41 @@ def test_compiled_kernel_scores_bit_for_bit_as_numpy() -> None:
                                                         slow.search(q, 10, exclude=[5]),
                                                         strict=True))
     assert index.main.scoring()[0] is not None and index.main._dense is None
-    other = LexicalIndex.build(docs)
-    other.main.tf = other.main.tf.astype(np.float64)  # a type the kernel was not checked with
-    other.scores(queries[0])
-    assert not other.main.takes_kernel and other.main.scoring()[0] is None
     more = [(i, {"w0": 2.0, "w3": 1.0, "late": 3.0}) for i in range(3000, 3100)]
     changed = index.updated(more)
     slow_changed = _numpy_only(slow.updated(more))
     slow_changed.delta.compiled = False
-    assert not changed.alone
+    assert not changed.alone and changed.delta.takes_kernel  # its delta goes through it too
     for q in [changed.query({"w0": 1.0, "late": 1.0, "w7": 2.0}), *queries[:5]]:
         assert np.array_equal(changed.scores(q), slow_changed.scores(q))
+    other = LexicalIndex.build(docs)
+    other.main.tf = other.main.tf.astype(np.float64)  # a type the kernel was not checked with
+    other.scores(queries[0])
+    assert not other.main.takes_kernel and other.main.scoring()[0] is None
+
+
+def test_a_saved_index_is_aligned_for_the_kernel(tmp_path: Path) -> None:
+    """The files put each array at a multiple of 8 bytes: a loaded index's postings are
+    aligned C arrays, which the kernel takes (and an unaligned copy is not taken)."""
+    from taskkb.lexical.kernel import column_adder
+
+    docs = _zipf_docs(13, 2500)
+    path = tmp_path / "x.idx"
+    LexicalIndex.build(docs).save(path)
+    loaded = LexicalIndex.load(path)
+    assert loaded.main.rows.flags.aligned and loaded.main.tf.flags.aligned
+    assert not loaded.main.rows.flags.writeable  # mapped from the file, not copied
+    slow = _numpy_only(LexicalIndex.load(path))
+    for j in range(0, 2499, 101):
+        q = loaded.query(dict(docs[j][1]))
+        assert np.array_equal(loaded.scores(q), slow.scores(q))
+    if column_adder() is not None:
+        assert loaded.main.takes_kernel and loaded.main.scoring()[0] is not None
+    raw = np.zeros(len(loaded.main.tf) * 4 + 1, np.uint8)
+    odd = raw[1:].view(np.float32)  # the same values, one byte off
+    odd[:] = loaded.main.tf
+    loaded.main.tf = odd
+    assert not odd.flags.aligned and not loaded.main.takes_kernel
 
 
 def test_kernel_probe_refuses_a_fused_multiply_add(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -694,6 +719,27 @@ def test_kernel_probe_refuses_a_fused_multiply_add(monkeypatch: pytest.MonkeyPat
                      + np.float64(x[0]) * tf.astype(np.float64)).astype(np.float32)
 
     monkeypatch.setattr(_sparsetools, "csc_matvec", fused)
+    monkeypatch.setattr(kernel, "_checked", False)
+    monkeypatch.setattr(kernel, "_adder", None)
+    assert kernel.column_adder() is None
+    docs = _zipf_docs(17, 2500)
+    index, slow = LexicalIndex.build(docs), _numpy_only(LexicalIndex.build(docs))
+    for j in range(0, 2499, 97):
+        q = index.query(dict(docs[j][1]))
+        assert np.array_equal(index.scores(q), slow.scores(q))
+    assert index.main.scoring()[0] is None and index.main._dense  # numpy's dense columns
+
+
+def test_a_kernel_that_fails_on_the_probe_is_not_used(monkeypatch: pytest.MonkeyPatch
+                                                       ) -> None:
+    from scipy.sparse import _sparsetools
+
+    from taskkb.lexical import kernel
+
+    def broken(*args):
+        raise RuntimeError("as SciPy's wrapper reports an error of its C++")
+
+    monkeypatch.setattr(_sparsetools, "csc_matvec", broken)
     monkeypatch.setattr(kernel, "_checked", False)
     monkeypatch.setattr(kernel, "_adder", None)
     assert kernel.column_adder() is None

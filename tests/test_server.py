@@ -752,3 +752,20 @@ def test_the_event_loop_never_waits_behind_a_waiting_writer(corpus_db: str) -> N
         assert calls == [1]
     finally:
         served.close()
+
+
+def test_warm_up_checks_the_lexical_kernel(corpus_db: str,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """A server imports and checks the lexical kernel while it warms up, so that no
+    request pays for SciPy's import."""
+    from taskkb.lexical import kernel
+    from taskkb.server.served import ServedKB
+
+    monkeypatch.setattr(kernel, "_checked", False)
+    monkeypatch.setattr(kernel, "_adder", None)
+    served = ServedKB(corpus_db)
+    try:
+        served.warm_up(("word",), lexical=True)
+        assert kernel._checked
+    finally:
+        served.close()

@@ -20,9 +20,14 @@ from taskkb.versions import FIELDS_VERSION
 if TYPE_CHECKING:
     from taskkb.lexical.index import LexicalIndex
 
-MANIFEST_VERSION = 4  # 3: raw counts and tf by segment, a delta file beside the main one;
-#                      4: where each row's postings are (a query by id reads its row)
-_MAGIC = b"TASKKB-LEXICAL-4\n"
+MANIFEST_VERSION = 5  # 3: raw counts and tf by segment, a delta file beside the main one;
+#                      4: where each row's postings are (a query by id reads its row);
+#                      5: each array starts at a multiple of ALIGN bytes
+_MAGIC = b"TASKKB-LEXICAL-5\n"
+ALIGN = 8
+"""Each array of a file starts at a multiple of this many bytes, so that the mapped arrays
+are aligned for their types (the compiled kernel of :mod:`taskkb.lexical.kernel` reads them
+as C arrays)."""
 
 
 @dataclass(frozen=True)
@@ -38,7 +43,7 @@ class LexicalManifest:
 
 
 DELTA_SUFFIX = ".delta"
-_DELTA_MAGIC = b"TASKKB-LEXDELT-1\n"
+_DELTA_MAGIC = b"TASKKB-LEXDELT-2\n"
 
 
 def delta_path(path: Path) -> Path:
@@ -74,11 +79,18 @@ def _write(path: Path, magic: bytes, head: dict[str, Any], blob: bytes,
     arrays = [np.asarray(a, dtype=t) for a, t in arrays]
     head = {**head, "vocab_bytes": len(blob), "lengths": [len(a) for a in arrays]}
     raw = json.dumps(head).encode()
-    parts = [magic, np.array([len(raw)], dtype="<i8").tobytes(), raw, blob]
-    # The arrays are written as they are (views, not copies: little-endian already on
-    # the machines this runs on, else converted above).
-    _atomic_write(path, [*parts, *(memoryview(np.ascontiguousarray(a)).cast("B")
-                                   for a in arrays)])
+    parts: list[bytes | memoryview] = [magic, np.array([len(raw)], dtype="<i8").tobytes(),
+                                       raw, blob]
+    at = sum(len(p) for p in parts)
+    for a in arrays:
+        pad = -at % ALIGN
+        if pad:
+            parts.append(bytes(pad))
+        # Written as it is (a view, not a copy: little-endian already on the machines
+        # this runs on, else converted above).
+        parts.append(memoryview(np.ascontiguousarray(a)).cast("B"))
+        at += pad + a.nbytes
+    _atomic_write(path, parts)
 
 
 def _read(path: Path, magic: bytes, dtypes: Sequence[str]
@@ -102,6 +114,7 @@ def _read(path: Path, magic: bytes, dtypes: Sequence[str]
         at += vocab_bytes
         arrays = []
         for dtype, n in zip(dtypes, head["lengths"], strict=True):
+            at += -at % ALIGN
             size = np.dtype(dtype).itemsize * int(n)
             if int(n) < 0 or at + size > len(raw):
                 raise ValueError("truncated")

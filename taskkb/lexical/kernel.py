@@ -50,11 +50,16 @@ def _checked_adder() -> ColumnAdder | None:
         from scipy.sparse import _sparsetools
 
         matvec = _sparsetools.csc_matvec
-    except (ImportError, AttributeError):
+    except Exception:
         return None
 
     def add(acc: np.ndarray, indptr: np.ndarray, rows: np.ndarray, tf: np.ndarray,
             columns: np.ndarray, factors: np.ndarray) -> None:
+        # The kernel takes one float type for every float array, the sums' included (a
+        # float64 acc would make the products float64: other bits), and does not check
+        # that a row is below len(acc): the segments' files are checked for that on load.
+        if acc.dtype != np.float32 or tf.dtype != np.float32:
+            raise TypeError("the lexical kernel adds float32 postings into float32 sums")
         n = len(acc)
         span = np.zeros(2, dtype=rows.dtype)  # one column's [0, length)
         x = np.zeros(1, dtype=np.float32)  # its factor
@@ -77,7 +82,7 @@ def _checked_adder() -> ColumnAdder | None:
         indptr = np.array([0, 1000, 1000, len(rows)], dtype=np.int64)
         try:
             add(acc, indptr, rows, tf, np.array([0, 1, 2]), np.array([f, f, f], np.float32))
-        except (TypeError, ValueError):
+        except Exception:
             return None
         if want.tobytes() != acc.tobytes():
             return None

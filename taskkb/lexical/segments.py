@@ -144,9 +144,10 @@ class _Segment:
     def takes_kernel(self) -> bool:
         """Whether the compiled kernel may add this segment's columns: allowed, and its
         postings of the types the kernel was checked with (int32 or int64 rows, float32
-        tf)."""
-        return (self.compiled and self.tf.dtype == np.float32
-                and self.rows.dtype in (np.int32, np.int64))
+        tf), aligned for them (a C array; the files align them: ``files.ALIGN``)."""
+        rows, tf = self.rows, self.tf
+        return (self.compiled and tf.dtype == np.float32 and rows.dtype in (np.int32, np.int64)
+                and bool(rows.flags.aligned) and bool(tf.flags.aligned))
 
     def dense_columns(self) -> dict[int, np.ndarray]:
         """Column -> tf of every row (float32, 0 where the term is absent) for the terms in
