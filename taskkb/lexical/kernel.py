@@ -11,8 +11,10 @@ a sum rounded to float32, per posting. A compiler may fuse the two into one mult
 (one rounding) where the processor has it, which would change the last bit of some scores;
 so :func:`column_adder` checks the kernel against ``np.add.at`` on a probe the first time it
 is asked, and answers None (numpy it is) if they differ in any bit, or if SciPy does not
-have the function as expected. Importing ``scipy.sparse`` costs 0.1-0.2 s, so a segment asks
-for the kernel from its second query on (a one-shot command's single query is numpy's).
+have the function as expected. It reads the postings as C arrays: a segment gives it only
+aligned int32/int64 rows and float32 tf (``_Segment.takes_kernel``; the index files align
+their arrays). Importing ``scipy.sparse`` costs 0.1-0.2 s, so a segment asks for the kernel
+from its second query on (a one-shot command's single query is numpy's).
 """
 
 from __future__ import annotations
