@@ -404,21 +404,13 @@ class LexicalIndex:
         factors = (q.weights * v.idf[cols]).astype(np.float32)
         main_cols = cols if v.g_main is None else v.g_main[cols]
         # Each segment's sums have their own array: a term at a time in each, in order.
-        if adder is not None:
-            held = main_cols >= 0
-            adder(acc, m.indptr, m.rows, m.tf, main_cols[held], factors[held])
-        else:
-            for f, c in zip(factors, main_cols.tolist(), strict=True):
-                if c >= 0:
-                    m.add_column(acc, c, f, dense, part)
+        held = main_cols >= 0
+        m.add_columns(acc, main_cols[held], factors[held], adder, dense, part)
         if v.g_delta is not None:
             delta_cols = v.g_delta[cols]
             held = delta_cols >= 0
-            if adder is not None and d.takes_kernel:
-                adder(acc_d, d.indptr, d.rows, d.tf, delta_cols[held], factors[held])
-            else:
-                for f, c in zip(factors[held], delta_cols[held].tolist(), strict=True):
-                    d.add_column(acc_d, c, f)
+            d.add_columns(acc_d, delta_cols[held], factors[held],
+                          adder if d.takes_kernel else None)
         if v.main_pos is None:
             return np.divide(acc, v.norm, dtype=np.float64)  # float32 -> float64 is exact
         out = np.zeros(len(v.ids), dtype=np.float64)

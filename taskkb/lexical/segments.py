@@ -170,6 +170,19 @@ class _Segment:
                 self._dense = dense
         return self._dense
 
+    def add_columns(self, acc: np.ndarray, columns: np.ndarray, factors: np.ndarray,
+                    adder: ColumnAdder | None = None,
+                    dense: dict[int, np.ndarray] | None = None,
+                    part: np.ndarray | None = None) -> None:
+        """``acc += f * tf`` of each column in turn with its float32 factor, as
+        :meth:`scoring` said: all by the kernel when it is given, else one at a time
+        (:meth:`add_column`)."""
+        if adder is not None:
+            adder(acc, self.indptr, self.rows, self.tf, columns, factors)
+            return
+        for c, f in zip(columns.tolist(), factors, strict=True):
+            self.add_column(acc, c, f, dense, part)
+
     def add_column(self, acc: np.ndarray, c: int, f: np.float32,
                    dense: dict[int, np.ndarray] | None = None,
                    part: np.ndarray | None = None) -> None:
