@@ -202,6 +202,8 @@ class Node:
         if not isinstance(node_id, str):
             raise TreeError(f"bad node id {node_id!r}")
         name = data.get("name")
+        if name is not None and not isinstance(name, str):
+            raise TreeError(f"name of {node_id!r} must be a string, not {name!r}")
         ports = data.get("ports") or {}
         if not isinstance(ports, Mapping) or not all(
             isinstance(k, str) and isinstance(v, str) for k, v in ports.items()

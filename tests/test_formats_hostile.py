@@ -313,6 +313,11 @@ def test_json_hostile_inputs() -> None:
     json_refused(b'{"id": "a\x00"}', "NUL byte")
     json_refused('{"format": "taskkb-tree/1", "id": "T", "root": {"kind": "Action", "id": NaN}}',
                  "NaN is not JSON")
+    # found by the fuzzer: 1e999 read as infinity, kept as a name, written back as Infinity
+    json_refused('{"format": "taskkb-tree/1", "id": "T", "root": {"kind": "Action", "id": "x",'
+                 ' "name": 1e999}}', "1e999 is too large for a float")
+    json_refused('{"format": "taskkb-tree/1", "id": "T", "root": {"kind": "Action", "id": "x",'
+                 ' "name": 12}}', "name of 'x' must be a string")
     json_refused('{"id": "T", "root": {"kind": "Teleport", "id": "x"}}', "bad node")
     json_refused('{"id": "T"', "malformed JSON")
     json_refused("42", "expected a tree object")

@@ -8,6 +8,7 @@ children they were written with (no linking), so ``read(write(trees))`` is exact
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -25,6 +26,15 @@ def _line(text: str, pos: int) -> int:
 
 def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not JSON")
+
+
+def _finite_float(text: str) -> float:
+    """A JSON number as a float; one too large for a float (``1e999``) is refused, as
+    Python would read it as infinity, which JSON cannot write back."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"the number {text[:40]} is too large for a float")
+    return value
 
 
 def _check_shape(data: Any, source: str, limits: FormatLimits) -> None:
@@ -96,7 +106,7 @@ def read_json(
         body = decode_strict(raw, "utf-8", "UTF-8", source)
     body = body.removeprefix("\ufeff")
     try:
-        data = json.loads(body, parse_constant=_reject_constant)
+        data = json.loads(body, parse_constant=_reject_constant, parse_float=_finite_float)
     except json.JSONDecodeError as exc:
         raise FormatError(f"malformed JSON: {exc.msg}", source, exc.lineno) from None
     except ValueError as exc:
