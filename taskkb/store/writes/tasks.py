@@ -1,51 +1,23 @@
-"""Writing: :class:`Transaction`, one all-or-nothing write (and how it plans a batch)."""
+"""Task rows: how a batch of trees is planned against what is stored (content hashes and
+(file, tree ID) keys), written, moved between files, pruned and removed."""
 
 from __future__ import annotations
 
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy import bindparam
-from sqlalchemy.engine import Connection
 
 from taskkb.store.packing import PackedText, pack, text_hash
-from taskkb.store.reads import Reader
-from taskkb.store.records import (
-    STDIN_SOURCE,
-    AddOutcome,
-    EmbeddingRow,
-    ModelLike,
-    Status,
-    StoredModel,
-    TaskRecord,
-)
-from taskkb.store.schema import (
-    embeddings,
-    models,
-    removals,
-    sources,
-    subtree_refs,
-    task_sources,
-    tasks,
-)
+from taskkb.store.records import STDIN_SOURCE, AddOutcome, Status, TaskRecord
+from taskkb.store.schema import embeddings, removals, sources, subtree_refs, task_sources, tasks
 from taskkb.store.sql import _chunks, _in, _insert_rows, _insert_rows_with_ids, _utcnow
-
-if TYPE_CHECKING:
-    import numpy as np
-
-
-Key = tuple[str, str]  # (source file, tree ID)
-_SOURCE_TEXT = "~source_text"  # a planned row's source text, until it becomes a source_id
-
-
-def _packed_source(rec: TaskRecord) -> PackedText | None:
-    """The record's packed source text, when it is of the record's very text (an ingest's
-    workers make them so); else None, and the store packs the text itself."""
-    p = rec.packed_source
-    return p if p is not None and p.text is rec.source_xml else None
+from taskkb.store.writes.base import _SOURCE_TEXT, Key
+from taskkb.store.writes.texts import SourceTexts, _packed_source
+from taskkb.store.writes.vectors import VectorWrites
 
 
 @dataclass(eq=False)
@@ -79,43 +51,12 @@ class _Slot:
         return slot
 
 
-class Transaction(Reader):
+class Transaction(SourceTexts, VectorWrites):
     """One all-or-nothing write, from :meth:`Store.transaction`.
 
     Attributes:
         seq: the revision this transaction commits as (stamped on the rows it writes).
     """
-
-    def __init__(self, conn: Connection, seq: int) -> None:
-        super().__init__(conn)
-        self.seq = seq
-        self.dirty = False
-        self._model_dims: dict[int, int] = {}
-        self._released: set[int] = set()  # source ids that tasks stopped referring to
-        # Tasks that had no vector and no sub-tree reference rows at all when this
-        # transaction inserted them (or deleted those rows), and the (method, model, task)
-        # vectors and the tasks' references put for them since: a put for such a task has
-        # nothing to replace, and skips its DELETE (on PostgreSQL the DELETE of a thousand
-        # fresh tasks' vectors was a quarter of an ingest's time, on tables whose statistics
-        # lag: autovacuum analyzes a minute later).
-        self._bare: set[int] = set()
-        self._bare_put: set[tuple[str, int, int]] = set()
-        self._bare_refs_put: set[int] = set()
-
-    def get_or_create_model(self, identity: ModelLike) -> StoredModel:
-        """The model's row, recorded now if it is new."""
-        found = self.find_model(identity)
-        if found is not None:
-            return found
-        row = {
-            "name": identity.name,
-            "dim": int(identity.dim),
-            "checksum": identity.checksum,
-            "created_at": _utcnow(),
-        }
-        new_id = self._conn.execute(models.insert().returning(models.c.id), row).scalar_one()
-        self.dirty = True
-        return StoredModel(int(new_id), row["name"], row["dim"], row["checksum"])
 
     def add_tasks(self, batch: Sequence[TaskRecord]) -> list[AddOutcome]:
         """Store a batch of trees, one outcome per record in order (see :class:`AddOutcome`).
@@ -383,99 +324,6 @@ class Transaction(Reader):
         if stale or moved or dropped or updated or live or stdin_ids:
             self.dirty = True
 
-    def _intern_sources(self, rows: Sequence[dict[str, Any]]) -> None:
-        """Replace each planned row's source text by the id of its ``sources`` row, storing
-        the texts not stored yet (each distinct text hashed and compressed once: the trees
-        of one file share its text). A row's text is a ``str``, or a :class:`PackedText`
-        hashed and compressed already."""
-        s = sources.c
-        ids: dict[str, int | None] = {}  # hash -> id
-        hash_of: dict[int, str] = {}  # id(text) -> hash: a file's trees share one object
-        texts: dict[str, str | PackedText] = {}
-        for row in rows:
-            text = row.get(_SOURCE_TEXT)
-            if text is None:
-                continue
-            h = hash_of.get(id(text))
-            if h is None:
-                h = text.hash if isinstance(text, PackedText) else text_hash(text)
-                hash_of[id(text)] = h
-                texts.setdefault(h, text)
-            ids[h] = None
-        if ids:
-            wanted = list(ids)
-            for chunk in _chunks(wanted, self._chunk):
-                q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
-                ids.update((h, int(i)) for h, i in self._conn.execute(q))
-            missing = [h for h in wanted if ids[h] is None]
-            if missing:
-                new_rows = []
-                for h in missing:
-                    text = texts[h]
-                    p = text if isinstance(text, PackedText) else PackedText.of(text)
-                    new_rows.append({"hash": h, "size": p.size, "data": p.data})
-                made = _insert_rows_with_ids(self._conn, sources, new_rows)
-                if made is not None:
-                    ids.update(zip(missing, made, strict=True))
-                else:
-                    for chunk in _chunks(missing, self._chunk):
-                        q = sa.select(s.hash, s.id).where(_in(self._conn, s.hash, chunk))
-                        ids.update((h, int(i)) for h, i in self._conn.execute(q))
-        for row in rows:
-            if _SOURCE_TEXT in row:
-                text = row.pop(_SOURCE_TEXT)
-                row["source_id"] = None if text is None else ids[hash_of[id(text)]]
-
-    def _release_sources_of(self, task_ids: Sequence[int]) -> None:
-        """Note the texts these tasks refer to now, about to be replaced or let go, for
-        :meth:`collect_sources`."""
-        t = tasks.c
-        for chunk in _chunks(list(task_ids), self._chunk):
-            q = sa.select(t.source_id).where(_in(self._conn, t.id, chunk))
-            self._released.update(i for i in self._conn.execute(q).scalars() if i is not None)
-
-    def collect_sources(self) -> int:
-        """Delete the source texts that this transaction's changes left without a task;
-        returns how many. Run by :meth:`Store.transaction` before it commits."""
-        released = sorted(self._released)
-        self._released.clear()
-        gone = 0
-        s = sources.c
-        for chunk in _chunks(released, self._chunk):
-            unused = (
-                sa.delete(sources)
-                .where(_in(self._conn, s.id, chunk))
-                .where(~sa.exists().where(tasks.c.source_id == s.id))
-            )
-            gone += self._conn.execute(unused).rowcount or 0
-        return gone
-
-    def _refresh_texts(self, slots: Sequence[_Slot]) -> None:
-        """Point unchanged tasks at the newer text of their primary file. Their vectors'
-        ``seq`` moves to this revision, so that the indexes that catch up by revision read
-        them again (the lexical index reads comments from the text)."""
-        if not slots:
-            return
-        t = tasks.c
-        rows = [{_SOURCE_TEXT: slot.new_text} for slot in slots]
-        self._intern_sources(rows)
-        ids = [int(slot.id) for slot in slots if slot.id is not None]
-        self._release_sources_of(ids)
-        now = _utcnow()
-        self._conn.execute(
-            sa.update(tasks).where(t.id == bindparam("b_id")).values(
-                source_id=bindparam("b_src"), updated_at=now),
-            [{"b_id": slot.id, "b_src": row["source_id"]} for slot, row in zip(
-                slots, rows, strict=True)],
-        )
-        for chunk in _chunks(ids, self._chunk):
-            self._conn.execute(
-                sa.update(embeddings).where(_in(self._conn, embeddings.c.task_id, chunk))
-                .values(seq=self.seq))
-        for slot in slots:
-            slot.new_text = None
-        self.dirty = True
-
     def _update_in_place(self, updated: dict[int, _Slot]) -> None:
         """New content for existing rows; their vectors and references go."""
         t = tasks.c
@@ -657,105 +505,3 @@ class Transaction(Reader):
         ]
         self._set_primary(slots)
         return self.remove_tasks(orphans)
-
-    def put_vectors(
-        self, method: str, model_id: int, task_ids: Sequence[int], vectors: np.ndarray
-    ) -> int:
-        """Store one (method, model)'s vectors for some tasks, replacing theirs; returns n.
-
-        ``vectors`` is ``(n, d)``; stored as float32 little-endian bytes with their norm.
-        """
-        import numpy as np
-
-        x = np.asarray(vectors)
-        if x.ndim == 1:
-            x = x[None, :]
-        if x.ndim != 2 or x.shape[0] != len(task_ids):
-            raise ValueError(f"{len(task_ids)} task ids for vectors of shape {x.shape}")
-        if not len(task_ids):
-            return 0
-        x = np.ascontiguousarray(x, dtype="<f4")
-        if not np.isfinite(x).all():
-            raise ValueError("vectors must be finite")
-        dim = int(x.shape[1])
-        model_dim = self._model_dim(model_id)
-        if model_dim is not None and model_dim != dim:
-            raise ValueError(f"vectors of dim {dim} for model {model_id} of dim {model_dim}")
-        ids = [int(i) for i in task_ids]
-        last = {tid: row for row, tid in enumerate(ids)}  # one row per task: the last wins
-        order = list(last)
-        norms = np.linalg.norm(x.astype(np.float64), axis=1)
-        e = embeddings.c
-        stale = [tid for tid in order
-                 if tid not in self._bare or (method, model_id, tid) in self._bare_put]
-        self._bare_put.update((method, model_id, tid) for tid in order if tid in self._bare)
-        for chunk in _chunks(stale, self._chunk):
-            self._conn.execute(
-                sa.delete(embeddings).where(
-                    e.method == method, e.model_id == model_id, _in(self._conn, e.task_id, chunk)
-                )
-            )
-        rows = [
-            {
-                "task_id": tid,
-                "method": method,
-                "model_id": model_id,
-                "dim": dim,
-                "vector": x[last[tid]].tobytes(),
-                "norm": float(norms[last[tid]]),
-                "seq": self.seq,
-            }
-            for tid in order
-        ]
-        _insert_rows(self._conn, embeddings, rows)
-        self.dirty = True
-        return len(rows)
-
-    def put_embeddings(self, rows: Iterable[EmbeddingRow]) -> int:
-        """Store vectors row by row (grouped into one bulk write per method and model)."""
-        import numpy as np
-
-        groups: dict[tuple[str, int], list[EmbeddingRow]] = {}
-        for row in rows:
-            groups.setdefault((row.method, row.model_id), []).append(row)
-        n = 0
-        for (method, model_id), group in groups.items():
-            dims = {np.asarray(r.vector).shape for r in group}
-            if len(dims) != 1:
-                raise ValueError(f"vectors of several shapes for {method}/{model_id}: {dims}")
-            matrix = np.stack([np.asarray(r.vector, dtype=np.float32) for r in group])
-            n += self.put_vectors(method, model_id, [r.task_id for r in group], matrix)
-        return n
-
-    def _model_dim(self, model_id: int) -> int | None:
-        if model_id not in self._model_dims:
-            dim = self._conn.execute(
-                sa.select(models.c.dim).where(models.c.id == model_id)
-            ).scalar_one_or_none()
-            if dim is None:
-                return None  # unknown: the foreign key refuses the rows
-            self._model_dims[model_id] = int(dim)
-        return self._model_dims[model_id]
-
-    def set_refs(self, task_id: int, refs: Mapping[str, bool] | Iterable[str]) -> None:
-        """Replace the sub-tree IDs a task refers to (``{ref_id: resolved}``; a plain
-        iterable of IDs means all unresolved)."""
-        self.set_refs_many({task_id: refs})
-
-    def set_refs_many(self, refs: Mapping[int, Mapping[str, bool] | Iterable[str]]) -> None:
-        """:meth:`set_refs` for many tasks in one bulk write."""
-        if not refs:
-            return
-        ids = [int(i) for i in refs]
-        stale = [i for i in ids if i not in self._bare or i in self._bare_refs_put]
-        self._bare_refs_put.update(i for i in ids if i in self._bare)
-        for chunk in _chunks(stale, self._chunk):
-            self._conn.execute(
-                sa.delete(subtree_refs).where(_in(self._conn, subtree_refs.c.task_id, chunk)))
-        rows = []
-        for task_id, given in refs.items():
-            pairs = given.items() if isinstance(given, Mapping) else ((r, False) for r in given)
-            for ref_id, resolved in dict(pairs).items():
-                rows.append({"task_id": int(task_id), "ref_id": ref_id, "resolved": bool(resolved)})
-        _insert_rows(self._conn, subtree_refs, rows)
-        self.dirty = True
