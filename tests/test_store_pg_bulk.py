@@ -257,3 +257,42 @@ def test_lookups_by_lists_of_awkward_strings_find_exactly_those(store: Store) ->
         ids = [r.tree_id for r in recs[:3]]
         got = conn.execute(sa.select(o.tree_id).where(_in(conn, o.tree_id, ids))).scalars()
         assert sorted(got) == sorted(ids)
+
+
+def test_postgresql_statistics_follow_a_store_that_grows(pg_database_url: str) -> None:
+    """On PostgreSQL the store analyzes its tables once it has written more task rows than
+    their statistics count (at least ANALYZE_MIN_ROWS), so that a new knowledge base is not
+    planned as an empty one for the first minute of an ingest (autovacuum is off here: only
+    the store analyzes)."""
+    from taskkb.store.facade import ANALYZE_MIN_ROWS, GROWING_TABLES
+
+    assert ANALYZE_MIN_ROWS == 500  # the counts below are laid out for it
+    s = open_store(pg_database_url)
+    try:
+        with s.engine.begin() as conn:
+            for table in GROWING_TABLES:
+                conn.exec_driver_sql(f"ALTER TABLE {table} SET (autovacuum_enabled = false)")
+
+        def counted() -> dict[str, float]:
+            with s.engine.connect() as conn:
+                return {t: float(conn.exec_driver_sql(
+                    f"SELECT reltuples FROM pg_class WHERE oid = to_regclass('{t}')").scalar())
+                    for t in ("tasks", "sources", "task_sources")}
+
+        def add(start: int, n: int) -> None:
+            with s.transaction() as tx:
+                tx.add_tasks([TaskRecord.from_tree(_tree(f"T{i}", f"Act{i}"), f"f{i}.xml",
+                                                   source_xml=f"<root>{i}</root>")
+                              for i in range(start, start + n)])
+
+        add(0, 100)
+        assert counted() == {"tasks": -1, "sources": -1, "task_sources": -1}  # never analyzed
+        add(100, 500)  # 600 written: more than the minimum
+        assert counted() == {"tasks": 600, "sources": 600, "task_sources": 600}
+        add(600, 300)  # 300 more: fewer than the 600 counted
+        assert counted()["tasks"] == 600
+        add(900, 400)  # 700 since: more than counted
+        assert counted() == {"tasks": 1300, "sources": 1300, "task_sources": 1300}
+        assert s.count() == 1300
+    finally:
+        s.close()

@@ -31,10 +31,11 @@ The package, by responsibility: :mod:`~taskkb.store.schema` (tables, ``SCHEMA_HE
 :mod:`~taskkb.store.records` (the dataclasses), :mod:`~taskkb.store.engine` (URLs, engines,
 migrations), :mod:`~taskkb.store.sql` (shared SQL helpers), :mod:`~taskkb.store.reads`
 (:class:`Reader`), :mod:`~taskkb.store.writes` (:class:`Transaction`, in parts: task rows,
-source texts, vectors); :mod:`~taskkb.store.packing` (how text is compressed and named), :mod:`~taskkb.store.facade` (:class:`Store`,
-:func:`open_store`). This module re-exports every public name lazily, so ``from taskkb.store
-import X`` works for every name, while ``taskkb.store.packing`` loads without SQLAlchemy
-(the read-only fast path of :mod:`taskkb.quick` uses it).
+source texts, vectors); :mod:`~taskkb.store.packing` (how text is compressed and named),
+:mod:`~taskkb.store.facade` (:class:`Store`, :func:`open_store`). This module re-exports
+every public name lazily, so ``from taskkb.store import X`` works for every name, while
+``taskkb.store.packing`` loads without SQLAlchemy (the read-only fast path of
+:mod:`taskkb.quick` uses it).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Concatenate, ParamSpec, TypeVar
 
 import sqlalchemy as sa
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Engine
 
 from taskkb.store.engine import (
     _WRITE,
@@ -100,6 +100,19 @@ __all__ = [
     "tasks",
     "upgrade",
 ]
+
+# The tables an ingest grows, analyzed together on PostgreSQL (Store._refresh_statistics).
+GROWING_TABLES = ("tasks", "sources", "task_sources", "embeddings", "subtree_refs")
+ANALYZE_MIN_ROWS = 500
+
+
+def _counted_rows(conn: Connection) -> int:
+    """How many rows PostgreSQL's statistics of ``tasks`` count (0 when never analyzed)."""
+    counted = conn.exec_driver_sql(
+        "SELECT reltuples FROM pg_class WHERE oid = to_regclass('tasks')").scalar()
+    conn.rollback()
+    return max(0, int(counted or 0))
+
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
@@ -218,6 +231,10 @@ class Store:
         self.url = url
         self._pinned = threading.local()  # .reader: this thread's pinned snapshot
         self._file = sqlite_file_of(engine)
+        # PostgreSQL: task rows written by this store since its tables' statistics were
+        # last refreshed, and how many rows those statistics counted (None: not read yet).
+        self._grown = 0
+        self._stats_rows: int | None = None
 
     @property
     def dialect(self) -> str:
@@ -334,8 +351,38 @@ class Store:
                 raise
             if tx.dirty:
                 trans.commit()
+                if tx.inserted and self.dialect == "postgresql":
+                    self._refresh_statistics(conn, tx.inserted)
             else:
                 trans.rollback()
+
+    def _refresh_statistics(self, conn: Connection, inserted: int) -> None:
+        """PostgreSQL: ``ANALYZE`` the tables an ingest grows once this store has written
+        more task rows than their statistics count (at least :data:`ANALYZE_MIN_ROWS`): so at
+        about 1,000, 2,000, 4,000... rows while a new knowledge base fills up, and rarely
+        after.
+
+        Without statistics (a new database, until autovacuum analyzes it, up to a minute
+        later) the planner takes ``x = ANY(array)`` of a hundred values to match half the
+        table, and scans all of ``task_sources`` for each lookup of a batch: an ingest of
+        100k one-tree files spent most of its first minute so (docs/performance.md, 21
+        December, PostgreSQL's statistics). A table this user does not own is skipped by
+        PostgreSQL with a warning, not an error.
+        """
+        self._grown += inserted
+        if self._stats_rows is None:
+            self._stats_rows = _counted_rows(conn)
+        if self._grown < max(self._stats_rows, ANALYZE_MIN_ROWS):
+            return
+        try:
+            with conn.begin():
+                conn.exec_driver_sql("ANALYZE " + ", ".join(GROWING_TABLES))
+            self._stats_rows = _counted_rows(conn)
+        except sa.exc.SQLAlchemyError:
+            # The write is committed; statistics are a hint to the planner (autovacuum
+            # refreshes them too). A failure here must not look like a failed write.
+            self._stats_rows = self._grown
+        self._grown = 0
 
     # -- shortcuts: reads (one snapshot each), the same signatures as Reader's --
 
