@@ -260,13 +260,13 @@ def test_lookups_by_lists_of_awkward_strings_find_exactly_those(store: Store) ->
 
 
 def test_postgresql_statistics_follow_a_store_that_grows(pg_database_url: str) -> None:
-    """On PostgreSQL the store analyzes its tables once it has written more task rows than
-    their statistics count (at least ANALYZE_MIN_ROWS), so that a new knowledge base is not
-    planned as an empty one for the first minute of an ingest (autovacuum is off here: only
-    the store analyzes)."""
-    from taskkb.store.facade import ANALYZE_MIN_ROWS, GROWING_TABLES
+    """On PostgreSQL the store analyzes its tables once it has written enough task rows to
+    make them ANALYZE_GROWTH times what their statistics count (at least ANALYZE_MIN_ROWS),
+    so that a new knowledge base is not planned as an empty one for the first minute of an
+    ingest (autovacuum is off here: only the store analyzes)."""
+    from taskkb.store.facade import ANALYZE_GROWTH, ANALYZE_MIN_ROWS, GROWING_TABLES
 
-    assert ANALYZE_MIN_ROWS == 500  # the counts below are laid out for it
+    assert (ANALYZE_MIN_ROWS, ANALYZE_GROWTH) == (500, 4)  # the counts below are laid out so
     s = open_store(pg_database_url)
     try:
         with s.engine.begin() as conn:
@@ -289,10 +289,14 @@ def test_postgresql_statistics_follow_a_store_that_grows(pg_database_url: str) -
         assert counted() == {"tasks": -1, "sources": -1, "task_sources": -1}  # never analyzed
         add(100, 500)  # 600 written: more than the minimum
         assert counted() == {"tasks": 600, "sources": 600, "task_sources": 600}
-        add(600, 300)  # 300 more: fewer than the 600 counted
+        add(600, 1000)  # 1,000 more: the tables are not yet 4 times the 600 counted
         assert counted()["tasks"] == 600
-        add(900, 400)  # 700 since: more than counted
-        assert counted() == {"tasks": 1300, "sources": 1300, "task_sources": 1300}
-        assert s.count() == 1300
+        add(1600, 900)  # 1,900 since: 2,500 rows, more than 4 times
+        assert counted() == {"tasks": 2500, "sources": 2500, "task_sources": 2500}
+        assert s.count() == 2500
+        with s.engine.connect() as conn:  # only the lookups' columns have statistics
+            analyzed = {r[0] for r in conn.exec_driver_sql(
+                "SELECT attname FROM pg_stats WHERE tablename = 'tasks'")}
+        assert analyzed == {"id", "content_hash", "source_id", "tree_id"}
     finally:
         s.close()

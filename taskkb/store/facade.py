@@ -101,9 +101,21 @@ __all__ = [
     "upgrade",
 ]
 
-# The tables an ingest grows, analyzed together on PostgreSQL (Store._refresh_statistics).
-GROWING_TABLES = ("tasks", "sources", "task_sources", "embeddings", "subtree_refs")
+# What an ingest's lookups filter and join on, in the tables it grows: analyzed together on
+# PostgreSQL while a store fills up (Store._refresh_statistics).
+GROWING_COLUMNS = {
+    "tasks": ("id", "content_hash", "source_id", "tree_id"),
+    "sources": ("id", "hash"),
+    "task_sources": ("source", "tree_id", "task_id"),
+    "embeddings": ("task_id",),
+    "subtree_refs": ("task_id", "ref_id"),
+}
+GROWING_TABLES = tuple(GROWING_COLUMNS)
 ANALYZE_MIN_ROWS = 500
+ANALYZE_GROWTH = 4  # analyze again once the tasks are this many times what was counted
+# A tenth of PostgreSQL's default sample (3,000 rows a table, not 30,000): enough for the
+# row counts and for lookups by unique keys, at a tenth of the cost on a large table.
+ANALYZE_STATISTICS_TARGET = 10
 
 
 def _counted_rows(conn: Connection) -> int:
@@ -357,10 +369,12 @@ class Store:
                 trans.rollback()
 
     def _refresh_statistics(self, conn: Connection, inserted: int) -> None:
-        """PostgreSQL: ``ANALYZE`` the tables an ingest grows once this store has written
-        more task rows than their statistics count (at least :data:`ANALYZE_MIN_ROWS`): so at
-        about 1,000, 2,000, 4,000... rows while a new knowledge base fills up, and rarely
-        after.
+        """PostgreSQL: ``ANALYZE`` the columns an ingest looks up by, in the tables it grows,
+        once this store has written enough task rows to make the tables
+        :data:`ANALYZE_GROWTH` times what their statistics count (and at least
+        :data:`ANALYZE_MIN_ROWS`): so at about 1k, 4k, 16k... rows while a new knowledge base
+        fills up, and rarely after. Between two, the planner scales the row counts by the
+        tables' sizes itself.
 
         Without statistics (a new database, until autovacuum analyzes it, up to a minute
         later) the planner takes ``x = ANY(array)`` of a hundred values to match half the
@@ -372,11 +386,14 @@ class Store:
         self._grown += inserted
         if self._stats_rows is None:
             self._stats_rows = _counted_rows(conn)
-        if self._grown < max(self._stats_rows, ANALYZE_MIN_ROWS):
+        if self._grown < max((ANALYZE_GROWTH - 1) * self._stats_rows, ANALYZE_MIN_ROWS):
             return
         try:
             with conn.begin():
-                conn.exec_driver_sql("ANALYZE " + ", ".join(GROWING_TABLES))
+                conn.exec_driver_sql(
+                    f"SET LOCAL default_statistics_target = {ANALYZE_STATISTICS_TARGET}")
+                conn.exec_driver_sql("ANALYZE " + ", ".join(
+                    f"{table} ({', '.join(cols)})" for table, cols in GROWING_COLUMNS.items()))
             self._stats_rows = _counted_rows(conn)
         except sa.exc.SQLAlchemyError:
             # The write is committed; statistics are a hint to the planner (autovacuum
