@@ -300,3 +300,23 @@ def test_postgresql_statistics_follow_a_store_that_grows(pg_database_url: str) -
         assert analyzed == {"id", "content_hash", "source_id", "tree_id"}
     finally:
         s.close()
+
+
+def test_a_failing_statistics_refresh_leaves_the_committed_write(
+        pg_database_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The refresh runs after the commit: when its ANALYZE fails (here a column that does not
+    exist), the write stands and no error reaches the caller."""
+    import taskkb.store.facade as facade
+
+    monkeypatch.setitem(facade.GROWING_COLUMNS, "tasks", ("no_such_column",))
+    s = open_store(pg_database_url)
+    try:
+        with s.transaction() as tx:
+            tx.add_tasks([TaskRecord.from_tree(_tree(f"T{i}", f"Act{i}"), f"f{i}.xml")
+                          for i in range(facade.ANALYZE_MIN_ROWS)])
+        assert s.count() == facade.ANALYZE_MIN_ROWS
+        with s.engine.connect() as conn:
+            assert float(conn.exec_driver_sql(
+                "SELECT reltuples FROM pg_class WHERE oid = to_regclass('tasks')").scalar()) == -1
+    finally:
+        s.close()

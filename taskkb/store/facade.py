@@ -384,11 +384,11 @@ class Store:
         PostgreSQL with a warning, not an error.
         """
         self._grown += inserted
-        if self._stats_rows is None:
-            self._stats_rows = _counted_rows(conn)
-        if self._grown < max((ANALYZE_GROWTH - 1) * self._stats_rows, ANALYZE_MIN_ROWS):
-            return
         try:
+            if self._stats_rows is None:
+                self._stats_rows = _counted_rows(conn)
+            if self._grown < max((ANALYZE_GROWTH - 1) * self._stats_rows, ANALYZE_MIN_ROWS):
+                return
             with conn.begin():
                 conn.exec_driver_sql(
                     f"SET LOCAL default_statistics_target = {ANALYZE_STATISTICS_TARGET}")
