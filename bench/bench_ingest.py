@@ -225,7 +225,7 @@ def stage_of(filename: str, func: str) -> str | None:
         return "SQL"
     if f.endswith("taskkb/index.py") or "/faiss/" in f:
         return "index"
-    if f.endswith("taskkb/kb.py"):
+    if "/taskkb/kb/" in f:
         return "kb glue"
     return "other"
 
@@ -279,14 +279,14 @@ STEPS: tuple[tuple[str, str, str], ...] = (
     ("ingestion.prepare_trees (canonical JSON + hash + vectors)", "taskkb/ingestion.py",
      "prepare_trees"),
     ("  WordMethod.embed", "taskkb/methods/word.py", "embed"),
-    ("KnowledgeBase._link_batch (sub-trees)", "taskkb/kb.py", "_link_batch"),
+    ("KnowledgeBase._link_batch (sub-trees)", "taskkb/kb/__init__.py", "_link_batch"),
     ("Transaction.add_tasks (dedup plan + INSERT)", "taskkb/store/writes/tasks.py", "add_tasks"),
     ("Transaction.prune_source(s)", "taskkb/store/writes/tasks.py", "prune_source|prune_sources"),
     ("Transaction.put_vectors", "taskkb/store/writes/vectors.py", "put_vectors"),
     ("Transaction.set_refs_many", "taskkb/store/writes/vectors.py", "set_refs_many"),
-    ("KnowledgeBase._update_dependents", "taskkb/kb.py", "_update_dependents"),
-    ("Store.transaction (BEGIN IMMEDIATE ... COMMIT)", "taskkb/store/__init__.py", "transaction"),
-    ("KnowledgeBase.sync_index (build + save)", "taskkb/kb.py", "sync_index"),
+    ("KnowledgeBase._update_dependents", "taskkb/kb/__init__.py", "_update_dependents"),
+    ("Store.transaction (BEGIN IMMEDIATE ... COMMIT)", "taskkb/store/facade.py", "transaction"),
+    ("KnowledgeBase.sync_index (build + save)", "taskkb/kb/indexes.py", "sync_index"),
     ("Store.unresolved_refs", "taskkb/store/reads.py", "unresolved_refs"),
 )
 
