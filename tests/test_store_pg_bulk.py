@@ -259,64 +259,37 @@ def test_lookups_by_lists_of_awkward_strings_find_exactly_those(store: Store) ->
         assert sorted(got) == sorted(ids)
 
 
-def test_postgresql_statistics_follow_a_store_that_grows(pg_database_url: str) -> None:
-    """On PostgreSQL the store analyzes its tables once it has written enough task rows to
-    make them ANALYZE_GROWTH times what their statistics count (at least ANALYZE_MIN_ROWS),
-    so that a new knowledge base is not planned as an empty one for the first minute of an
-    ingest (autovacuum is off here: only the store analyzes)."""
-    from taskkb.store.facade import ANALYZE_GROWTH, ANALYZE_MIN_ROWS, GROWING_TABLES
 
-    assert (ANALYZE_MIN_ROWS, ANALYZE_GROWTH) == (500, 4)  # the counts below are laid out so
+def test_a_write_on_postgresql_looks_batches_up_by_index_without_statistics(
+        pg_database_url: str) -> None:
+    """A new knowledge base has no planner statistics (autovacuum off here, as in the first
+    minute of a real one): outside a write PostgreSQL scans ``tasks`` to look up a hundred
+    content hashes, and inside the store's write transaction it uses the unique index (the
+    sequential scan is off there). Before, each batch of an ingest into a new database
+    scanned whole tables so, until autovacuum analyzed them."""
     s = open_store(pg_database_url)
     try:
         with s.engine.begin() as conn:
-            for table in GROWING_TABLES:
+            for table in ("tasks", "sources", "task_sources", "embeddings"):
                 conn.exec_driver_sql(f"ALTER TABLE {table} SET (autovacuum_enabled = false)")
-
-        def counted() -> dict[str, float]:
-            with s.engine.connect() as conn:
-                return {t: float(conn.exec_driver_sql(
-                    f"SELECT reltuples FROM pg_class WHERE oid = to_regclass('{t}')").scalar())
-                    for t in ("tasks", "sources", "task_sources")}
-
-        def add(start: int, n: int) -> None:
-            with s.transaction() as tx:
-                tx.add_tasks([TaskRecord.from_tree(_tree(f"T{i}", f"Act{i}"), f"f{i}.xml",
-                                                   source_xml=f"<root>{i}</root>")
-                              for i in range(start, start + n)])
-
-        add(0, 100)
-        assert counted() == {"tasks": -1, "sources": -1, "task_sources": -1}  # never analyzed
-        add(100, 500)  # 600 written: more than the minimum
-        assert counted() == {"tasks": 600, "sources": 600, "task_sources": 600}
-        add(600, 1000)  # 1,000 more: the tables are not yet 4 times the 600 counted
-        assert counted()["tasks"] == 600
-        add(1600, 900)  # 1,900 since: 2,500 rows, more than 4 times
-        assert counted() == {"tasks": 2500, "sources": 2500, "task_sources": 2500}
-        assert s.count() == 2500
-        with s.engine.connect() as conn:  # only the lookups' columns have statistics
-            analyzed = {r[0] for r in conn.exec_driver_sql(
-                "SELECT attname FROM pg_stats WHERE tablename = 'tasks'")}
-        assert analyzed == {"id", "content_hash", "source_id", "tree_id"}
-    finally:
-        s.close()
-
-
-def test_a_failing_statistics_refresh_leaves_the_committed_write(
-        pg_database_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The refresh runs after the commit: when its ANALYZE fails (here a column that does not
-    exist), the write stands and no error reaches the caller."""
-    import taskkb.store.facade as facade
-
-    monkeypatch.setitem(facade.GROWING_COLUMNS, "tasks", ("no_such_column",))
-    s = open_store(pg_database_url)
-    try:
         with s.transaction() as tx:
-            tx.add_tasks([TaskRecord.from_tree(_tree(f"T{i}", f"Act{i}"), f"f{i}.xml")
-                          for i in range(facade.ANALYZE_MIN_ROWS)])
-        assert s.count() == facade.ANALYZE_MIN_ROWS
+            tx.add_tasks([TaskRecord.from_tree(_tree(f"T{i}", f"Act{i}"), f"f{i}.xml",
+                                               source_xml=f"<root>{i}</root>")
+                          for i in range(3000)])
+        hashes = "{" + ",".join(f"\\\\x{i:064x}" for i in range(100)) + "}"
+        lookup = f"EXPLAIN SELECT id FROM tasks WHERE content_hash = ANY('{hashes}'::bytea[])"
+
+        def plan(conn: sa.Connection) -> str:
+            return "\n".join(r[0] for r in conn.exec_driver_sql(lookup))
+
         with s.engine.connect() as conn:
             assert float(conn.exec_driver_sql(
                 "SELECT reltuples FROM pg_class WHERE oid = to_regclass('tasks')").scalar()) == -1
+            outside = plan(conn)
+        with s.transaction() as tx:
+            inside = plan(tx._conn)
+        assert "Seq Scan on tasks" in outside
+        assert "uq_tasks_content_hash" in inside and "Seq Scan" not in inside
+        assert s.count() == 3000
     finally:
         s.close()

@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Concatenate, ParamSpec, TypeVar
 
 import sqlalchemy as sa
-from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.engine import Engine
 
 from taskkb.store.engine import (
     _WRITE,
@@ -100,31 +100,6 @@ __all__ = [
     "tasks",
     "upgrade",
 ]
-
-# What an ingest's lookups filter and join on, in the tables it grows: analyzed together on
-# PostgreSQL while a store fills up (Store._refresh_statistics).
-GROWING_COLUMNS = {
-    "tasks": ("id", "content_hash", "source_id", "tree_id"),
-    "sources": ("id", "hash"),
-    "task_sources": ("source", "tree_id", "task_id"),
-    "embeddings": ("task_id",),
-    "subtree_refs": ("task_id", "ref_id"),
-}
-GROWING_TABLES = tuple(GROWING_COLUMNS)
-ANALYZE_MIN_ROWS = 500
-ANALYZE_GROWTH = 4  # analyze again once the tasks are this many times what was counted
-# A tenth of PostgreSQL's default sample (3,000 rows a table, not 30,000): enough for the
-# row counts and for lookups by unique keys, at a tenth of the cost on a large table.
-ANALYZE_STATISTICS_TARGET = 10
-
-
-def _counted_rows(conn: Connection) -> int:
-    """How many rows PostgreSQL's statistics of ``tasks`` count (0 when never analyzed)."""
-    counted = conn.exec_driver_sql(
-        "SELECT reltuples FROM pg_class WHERE oid = to_regclass('tasks')").scalar()
-    conn.rollback()
-    return max(0, int(counted or 0))
-
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
@@ -243,10 +218,6 @@ class Store:
         self.url = url
         self._pinned = threading.local()  # .reader: this thread's pinned snapshot
         self._file = sqlite_file_of(engine)
-        # PostgreSQL: task rows written by this store since its tables' statistics were
-        # last refreshed, and how many rows those statistics counted (None: not read yet).
-        self._grown = 0
-        self._stats_rows: int | None = None
 
     @property
     def dialect(self) -> str:
@@ -348,6 +319,15 @@ class Store:
         with self._writer.connect() as conn:
             trans = conn.begin()
             try:
+                if self.dialect == "postgresql":
+                    # A write looks rows up by indexed keys only (content hashes, files, ids),
+                    # in batches of a hundred: an index is always the plan. Without statistics
+                    # (a new knowledge base, until autovacuum analyzes it, up to a minute
+                    # later) PostgreSQL takes each value of x = ANY(array) to match 0.5 % of
+                    # the rows, and scanned whole tables for each lookup; with statistics
+                    # made while the tables were small, it did as they grew
+                    # (docs/performance.md, 21 December, PostgreSQL's plans).
+                    conn.exec_driver_sql("SET LOCAL enable_seqscan = off")
                 seq = conn.execute(
                     sa.update(meta)
                     .where(meta.c.id == 1)
@@ -363,43 +343,8 @@ class Store:
                 raise
             if tx.dirty:
                 trans.commit()
-                if tx.inserted and self.dialect == "postgresql":
-                    self._refresh_statistics(conn, tx.inserted)
             else:
                 trans.rollback()
-
-    def _refresh_statistics(self, conn: Connection, inserted: int) -> None:
-        """PostgreSQL: ``ANALYZE`` the columns an ingest looks up by, in the tables it grows,
-        once this store has written enough task rows to make the tables
-        :data:`ANALYZE_GROWTH` times what their statistics count (and at least
-        :data:`ANALYZE_MIN_ROWS`): so at about 1k, 4k, 16k... rows while a new knowledge base
-        fills up, and rarely after. Between two, the planner scales the row counts by the
-        tables' sizes itself.
-
-        Without statistics (a new database, until autovacuum analyzes it, up to a minute
-        later) the planner takes ``x = ANY(array)`` of a hundred values to match half the
-        table, and scans all of ``task_sources`` for each lookup of a batch: an ingest of
-        100k one-tree files spent most of its first minute so (docs/performance.md, 21
-        December, PostgreSQL's statistics). A table this user does not own is skipped by
-        PostgreSQL with a warning, not an error.
-        """
-        self._grown += inserted
-        try:
-            if self._stats_rows is None:
-                self._stats_rows = _counted_rows(conn)
-            if self._grown < max((ANALYZE_GROWTH - 1) * self._stats_rows, ANALYZE_MIN_ROWS):
-                return
-            with conn.begin():
-                conn.exec_driver_sql(
-                    f"SET LOCAL default_statistics_target = {ANALYZE_STATISTICS_TARGET}")
-                conn.exec_driver_sql("ANALYZE " + ", ".join(
-                    f"{table} ({', '.join(cols)})" for table, cols in GROWING_COLUMNS.items()))
-            self._stats_rows = _counted_rows(conn)
-        except sa.exc.SQLAlchemyError:
-            # The write is committed; statistics are a hint to the planner (autovacuum
-            # refreshes them too). A failure here must not look like a failed write.
-            self._stats_rows = self._grown
-        self._grown = 0
 
     # -- shortcuts: reads (one snapshot each), the same signatures as Reader's --
 

@@ -23,7 +23,6 @@ class WriteState(Reader):
         super().__init__(conn)
         self.seq = seq
         self.dirty = False
-        self.inserted = 0  # task rows this transaction inserted
         self._model_dims: dict[int, int] = {}
         self._released: set[int] = set()  # source ids that tasks stopped referring to
         # Tasks that had no vector and no sub-tree reference rows at all when this

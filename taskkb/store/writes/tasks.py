@@ -296,7 +296,6 @@ class Transaction(SourceTexts, VectorWrites):
                 for slot in live:
                     slot.id = new_ids[slot.hash]
             self._bare.update(int(slot.id) for slot in live if slot.id is not None)
-            self.inserted += len(live)
         if moved:
             # In key order: files come in path order, so the primary key grows at its right
             # end, whose B-tree pages split full (in a file's tree order, PostgreSQL's were
