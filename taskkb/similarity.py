@@ -20,10 +20,19 @@ if TYPE_CHECKING:  # numpy.typing costs a query's start a few ms
     from numpy.typing import ArrayLike, NDArray
 
 
+def _peak_scaled(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each row divided by its largest absolute component (a zero row stays zero): the same
+    cosines, but norms that neither square tiny components into subnormal numbers (which
+    keep too few digits: the cosine of [1e-161, 1e-161] with [0, 1] came out 0.50003 as an
+    angular similarity, not 0.5) nor overflow on huge ones."""
+    peak = np.max(np.abs(rows), axis=1, keepdims=True)
+    return rows / np.where(peak > 0, peak, 1.0)
+
+
 def cosine_matrix(a: ArrayLike, b: ArrayLike | None = None) -> NDArray[np.float64]:
     """Cosine of every row of ``a`` with every row of ``b`` (default ``a``), zero rows -> 0."""
-    x = np.atleast_2d(np.asarray(a, dtype=np.float64))
-    y = x if b is None else np.atleast_2d(np.asarray(b, dtype=np.float64))
+    x = _peak_scaled(np.atleast_2d(np.asarray(a, dtype=np.float64)))
+    y = x if b is None else _peak_scaled(np.atleast_2d(np.asarray(b, dtype=np.float64)))
     nx = np.linalg.norm(x, axis=1)
     ny = np.linalg.norm(y, axis=1)
     denom = np.outer(nx, ny)

@@ -350,6 +350,9 @@ vectors = st.integers(1, 8).flatmap(lambda d: st.tuples(
 
 
 @given(vectors)
+@example((np.array([2.99325548e-157]), np.array([2.99325548e-157])))  # found in a README run
+@example((np.array([2.18927467e-161, 2.18927467e-161]), np.array([0.0, 1.0])))  # and in a soak
+@example((np.array([8.13607122e-262]), np.array([0.0])))  # its norm's square underflows to 0
 def test_measures_are_in_range_symmetric_and_one_on_the_diagonal(
     pair: tuple[np.ndarray, np.ndarray]
 ) -> None:
@@ -360,13 +363,16 @@ def test_measures_are_in_range_symmetric_and_one_on_the_diagonal(
         assert fn(v, u) == pytest.approx(s, abs=1e-12)
     nu, nv = np.linalg.norm(u), np.linalg.norm(v)
     assert magnitude_similarity(u, u) == pytest.approx(1.0, abs=1e-12)  # zero included
-    if nu * nu > 0:
+    if u.any():  # however small: a vector of tiny components is not a zero vector
         assert angular_similarity(u, u) == pytest.approx(1.0, abs=1e-6)
     else:  # the documented rule: a zero vector's cosine with anything is 0
         assert angular_similarity(u, v) == 0.0 == angular_similarity(u, u)
-    # Independently: Eq. (4) from the cosine, Eq. (5) from the lengths.
-    if nu > 0 and nv > 0 and math.isfinite(nu * nv) and nu * nv > 0:
-        cos = float(np.clip(np.dot(u / nu, v / nv), -1.0, 1.0))
+    # Independently: Eq. (4) from the cosine, Eq. (5) from the lengths. The cosine of
+    # vectors scaled to a largest component of 1 first: a norm of tiny components squares
+    # them into subnormal numbers, which keep too few digits for a cosine of 1 - 1e-11.
+    if u.any() and v.any():
+        us, vs = u / np.max(np.abs(u)), v / np.max(np.abs(v))
+        cos = float(np.clip(np.dot(us / np.linalg.norm(us), vs / np.linalg.norm(vs)), -1.0, 1.0))
         assert angular_similarity(u, v) == pytest.approx(1 - 2 * math.acos(cos) / math.pi,
                                                          abs=1e-6)
     if max(nu, nv) > 0:
