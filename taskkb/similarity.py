@@ -23,7 +23,7 @@ if TYPE_CHECKING:  # numpy.typing costs a query's start a few ms
 def _peak_scaled(rows: NDArray[np.float64]) -> NDArray[np.float64]:
     """Each row divided by its largest absolute component (a zero row stays zero): the same
     cosines, but norms that neither square tiny components into subnormal numbers (which
-    keep too few digits: the cosine of [1e-161, 1e-161] with [0, 1] came out 0.50003 as an
+    keep too few digits: the cosine of [2e-161, 2e-161] with [0, 1] came out 0.50003 as an
     angular similarity, not 0.5) nor overflow on huge ones."""
     peak = np.max(np.abs(rows), axis=1, keepdims=True)
     return rows / np.where(peak > 0, peak, 1.0)
