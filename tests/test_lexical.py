@@ -682,6 +682,46 @@ def test_compiled_kernel_scores_bit_for_bit_as_numpy() -> None:
     assert not other.main.takes_kernel and other.main.scoring()[0] is None
 
 
+def test_kernel_adds_descending_columns_in_one_call(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Columns in descending order (as a query's are given) are one call of the kernel, with
+    empty spans between them; the sums are ``np.add.at``'s in the same order, bit for bit,
+    empty columns and overlapping rows included. Other orders are a call per column."""
+    from scipy.sparse import _sparsetools
+
+    from taskkb.lexical import kernel
+
+    calls = []
+    real = _sparsetools.csc_matvec
+    monkeypatch.setattr(_sparsetools, "csc_matvec",
+                        lambda *a: (calls.append(a[1]), real(*a))[1])
+    monkeypatch.setattr(kernel, "_checked", False)  # made again, over the counting wrapper
+    monkeypatch.setattr(kernel, "_adder", None)
+    add = kernel.column_adder()
+    if add is None:
+        pytest.skip("SciPy's kernel differs from numpy here (or is missing): numpy is used")
+    rng = np.random.default_rng(5)
+    sizes = rng.integers(0, 300, 40)
+    sizes[[3, 4, 17]] = 0
+    n = 500
+    rows = np.concatenate([np.sort(rng.choice(n, s, replace=False)) for s in sizes]
+                          ).astype(np.int32)
+    tf = (1 + np.log(rng.integers(1, 9, len(rows)))).astype(np.float32)
+    indptr = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    for columns in (np.array([39, 30, 17, 5, 4, 3, 0]), np.arange(40)[::-1],
+                    np.array([2, 9, 4])):
+        factors = (rng.random(len(columns)) * 3).astype(np.float32)
+        start = (rng.random(n) * 10).astype(np.float32)
+        want, got = start.copy(), start.copy()
+        for c, f in zip(columns.tolist(), factors, strict=True):
+            np.add.at(want, rows[indptr[c] : indptr[c + 1]], f * tf[indptr[c] : indptr[c + 1]])
+        calls.clear()
+        add(got, indptr, rows, tf, columns, factors)
+        assert got.tobytes() == want.tobytes()
+        descending = bool(np.all(np.diff(columns) < 0))
+        assert calls == ([2 * len(columns) - 1] if descending
+                         else [1] * int(np.count_nonzero(sizes[columns])))
+
+
 def test_a_saved_index_is_aligned_for_the_kernel(tmp_path: Path) -> None:
     """The files put each array at a multiple of 8 bytes: a loaded index's postings are
     aligned C arrays, which the kernel takes (and an unaligned copy is not taken)."""
@@ -715,8 +755,10 @@ def test_kernel_probe_refuses_a_fused_multiply_add(monkeypatch: pytest.MonkeyPat
     from taskkb.lexical import kernel
 
     def fused(n_row, n_col, ap, rows, tf, x, acc):
-        acc[rows] = (acc[rows].astype(np.float64)
-                     + np.float64(x[0]) * tf.astype(np.float64)).astype(np.float32)
+        for j in range(n_col):  # the kernel's loop, each sum rounded once
+            r, t = rows[ap[j] : ap[j + 1]], tf[ap[j] : ap[j + 1]]
+            acc[r] = (acc[r].astype(np.float64)
+                      + np.float64(x[j]) * t.astype(np.float64)).astype(np.float32)
 
     monkeypatch.setattr(_sparsetools, "csc_matvec", fused)
     monkeypatch.setattr(kernel, "_checked", False)

@@ -388,9 +388,10 @@ class LexicalIndex:
     def scores(self, q: QueryVector) -> np.ndarray:
         """The cosine of every row with the query, ``(n,)`` in row order: the query's
         terms' postings, one column at a time (a row occurs once in a column), in each
-        segment; each row's sum is made in the same (term) order whichever segment holds
-        it, then divided by its norm. A column is added in one pass: by the compiled kernel
-        of :mod:`taskkb.lexical.kernel` once the segment has answered a query, else by
+        segment; each row's sum is made in the same order (the last term first) whichever
+        segment holds it, then divided by its norm. A column is added in one pass: by the
+        compiled kernel of :mod:`taskkb.lexical.kernel` (all of a segment's columns in one
+        call) once the segment has answered a query, else by
         :meth:`_Segment.add_column` (``np.add.at``, a third of the time of ``acc[rows] +=
         ...``, which gathers, adds and scatters, or a dense column); the same sums, bit for
         bit, every way."""
@@ -403,13 +404,15 @@ class LexicalIndex:
         # Each term's factor (as float32: the same as one at a time) and main column.
         factors = (q.weights * v.idf[cols]).astype(np.float32)
         main_cols = cols if v.g_main is None else v.g_main[cols]
-        # Each segment's sums have their own array: a term at a time in each, in order.
+        # Each segment's sums have their own array: a term at a time in each, the last
+        # term first (a segment's columns are in term order: descending, which the kernel
+        # adds in one call).
         held = main_cols >= 0
-        m.add_columns(acc, main_cols[held], factors[held], adder, dense, part)
+        m.add_columns(acc, main_cols[held][::-1], factors[held][::-1], adder, dense, part)
         if v.g_delta is not None:
             delta_cols = v.g_delta[cols]
             held = delta_cols >= 0
-            d.add_columns(acc_d, delta_cols[held], factors[held],
+            d.add_columns(acc_d, delta_cols[held][::-1], factors[held][::-1],
                           adder if d.takes_kernel else None)
         if v.main_pos is None:
             return np.divide(acc, v.norm, dtype=np.float64)  # float32 -> float64 is exact

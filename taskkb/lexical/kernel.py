@@ -15,6 +15,13 @@ have the function as expected. It reads the postings as C arrays: a segment give
 aligned int32/int64 rows and float32 tf (``_Segment.takes_kernel``; the index files align
 their arrays). Importing ``scipy.sparse`` costs 0.1-0.2 s, so a segment asks for the kernel
 from its second query on (a one-shot command's single query is numpy's).
+
+A query's columns in descending order are one call of the kernel, not one per column: the
+kernel's column ``j`` is ``Ap[j]:Ap[j + 1]``, so the columns are given as ``Ap = [lo_0, hi_0,
+lo_1, hi_1, ...]`` with factors ``[f_0, 0, f_1, 0, ...]``, and each "column" between two of
+them, ``hi_k:lo_{k+1}``, is empty because column ``k + 1`` ends where or before column ``k``
+begins. The same products and sums in the same order as one call per column (the probe
+checks both ways); the Python loop of 60 calls is what it saves.
 """
 
 from __future__ import annotations
@@ -28,7 +35,8 @@ ColumnAdder = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarr
                         np.ndarray], None]
 """``add(acc, indptr, rows, tf, columns, factors)``: for each column ``c`` in turn (with its
 float32 factor ``f``), ``acc[rows[lo:hi]] += f * tf[lo:hi]`` over its postings ``lo:hi =
-indptr[c]:indptr[c + 1]`` (float32; a column's rows distinct)."""
+indptr[c]:indptr[c + 1]`` (float32; a column's rows distinct). Fastest with the columns in
+descending order (one call of the kernel)."""
 
 _lock = threading.Lock()
 _checked = False
@@ -62,7 +70,16 @@ def _checked_adder() -> ColumnAdder | None:
         # that a row is below len(acc): the segments' files are checked for that on load.
         if acc.dtype != np.float32 or tf.dtype != np.float32:
             raise TypeError("the lexical kernel adds float32 postings into float32 sums")
-        n = len(acc)
+        n, m = len(acc), len(columns)
+        if m > 1 and bool(np.all(columns[1:] < columns[:-1])):
+            # Descending: one call, the columns' spans interleaved with empty ones.
+            spans = np.empty(2 * m, dtype=rows.dtype)
+            spans[0::2] = indptr[columns]
+            spans[1::2] = indptr[columns + 1]
+            x = np.zeros(2 * m - 1, dtype=np.float32)
+            x[0::2] = factors
+            matvec(n, 2 * m - 1, spans, rows, tf, x, acc)
+            return
         span = np.zeros(2, dtype=rows.dtype)  # one column's [0, length)
         x = np.zeros(1, dtype=np.float32)  # its factor
         starts, ends = indptr[columns].tolist(), indptr[columns + 1].tolist()
@@ -74,18 +91,23 @@ def _checked_adder() -> ColumnAdder | None:
 
     rng = np.random.default_rng(0)
     for index_type in (np.int32, np.int64):
-        acc = rng.random(4096, dtype=np.float32) * 100
-        rows = np.sort(rng.choice(len(acc), 3000, replace=False)).astype(index_type)
+        # Four columns (one empty) whose rows overlap, added in both orders: ascending (a
+        # call per column) and descending (one call).
+        start = rng.random(4096, dtype=np.float32) * 100
+        rows = np.concatenate([np.sort(rng.choice(len(start), size, replace=False))
+                               for size in (1000, 0, 1200, 800)]).astype(index_type)
         tf = 1 + np.log(rng.integers(1, 9, len(rows)).astype(np.float32))
-        f = np.float32(rng.random() * 3)
-        want = acc.copy()
-        np.add.at(want, rows[:1000], f * tf[:1000])
-        np.add.at(want, rows[1000:], f * tf[1000:])
-        indptr = np.array([0, 1000, 1000, len(rows)], dtype=np.int64)
-        try:
-            add(acc, indptr, rows, tf, np.array([0, 1, 2]), np.array([f, f, f], np.float32))
-        except Exception:
-            return None
-        if want.tobytes() != acc.tobytes():
-            return None
+        indptr = np.array([0, 1000, 1000, 2200, 3000], dtype=np.int64)
+        factors = (rng.random(4) * 3).astype(np.float32)
+        for columns in (np.arange(4), np.arange(4)[::-1]):
+            want, acc = start.copy(), start.copy()
+            for c in columns.tolist():
+                lo, hi = int(indptr[c]), int(indptr[c + 1])
+                np.add.at(want, rows[lo:hi], factors[c] * tf[lo:hi])
+            try:
+                add(acc, indptr, rows, tf, columns, factors[columns])
+            except Exception:
+                return None
+            if want.tobytes() != acc.tobytes():
+                return None
     return add
