@@ -75,3 +75,12 @@ def lexical_file(base: Path, profile: str, fields_version: int) -> Path:
 def index_dir_of(db_file: Path) -> Path:
     """The directory beside a SQLite file where its index files live."""
     return db_file.with_name(db_file.name + ".index")
+
+
+def server_index_dir(url: str) -> Path:
+    """Where the index files of a database on a server (a PostgreSQL URL, as the store
+    resolved it) live: the user's cache directory, in a folder named by the URL's hash."""
+    import hashlib
+
+    digest = hashlib.sha256(url.encode()).hexdigest()[:16]
+    return user_dir("cache") / "indexes" / digest

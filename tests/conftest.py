@@ -9,6 +9,7 @@ from __future__ import annotations
 # a throwaway one started here by the same script for the session. Without PostgreSQL's
 # binaries the PostgreSQL runs are skipped, except under CI (env CI set), where they fail.
 import os
+import shutil
 import subprocess
 import uuid
 from collections.abc import Iterator
@@ -60,22 +61,28 @@ def pg_server_url() -> Iterator[str]:
 
 @pytest.fixture
 def pg_database_url(pg_server_url: str) -> Iterator[str]:
-    """A new, empty PostgreSQL database for one test, dropped afterwards."""
+    """A new, empty PostgreSQL database for one test, dropped afterwards with the index
+    files a knowledge base on it kept in the user's cache directory."""
     import sqlalchemy as sa
+
+    from taskkb.location import server_index_dir
+    from taskkb.store.engine import resolve_url
 
     server = sa.engine.make_url(pg_server_url)
     if server.drivername == "postgresql":
         server = server.set(drivername="postgresql+psycopg")
     name = f"taskkb_test_{uuid.uuid4().hex[:12]}"
     admin = sa.create_engine(server, isolation_level="AUTOCOMMIT", poolclass=sa.pool.NullPool)
+    url = server.set(database=name).render_as_string(hide_password=False)
     try:
         with admin.connect() as conn:
             conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
-        yield server.set(database=name).render_as_string(hide_password=False)
+        yield url
         with admin.connect() as conn:
             conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
     finally:
         admin.dispose()
+        shutil.rmtree(server_index_dir(resolve_url(url)), ignore_errors=True)
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

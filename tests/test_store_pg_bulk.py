@@ -293,3 +293,25 @@ def test_a_write_on_postgresql_looks_batches_up_by_index_without_statistics(
         assert s.count() == 3000
     finally:
         s.close()
+
+
+def test_a_server_database_keeps_its_index_files_where_the_test_fixture_removes_them(
+        pg_database_url: str, monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """A knowledge base on PostgreSQL saves its index files in the user's cache directory,
+    in the folder :func:`taskkb.location.server_index_dir` names (the one the
+    ``pg_database_url`` fixture removes with the database, so tests leave none behind)."""
+    from taskkb.kb import KnowledgeBase
+    from taskkb.location import server_index_dir
+    from taskkb.store.engine import resolve_url
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    kb = KnowledgeBase(pg_database_url)
+    try:
+        kb.add(Tree("t", Node(Kind.SEQUENCE, "Sequence", children=(
+            Node(Kind.ACTION, "OpenGripper"), Node(Kind.ACTION, "MoveArm")))))
+        kb.sync_index("word", save=True)
+    finally:
+        kb.close()
+    where = server_index_dir(resolve_url(pg_database_url))
+    assert where.parent.parent == tmp_path / "cache" / "taskkb"
+    assert [p.suffix for p in where.iterdir()] == [".faiss"]

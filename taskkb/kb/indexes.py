@@ -4,7 +4,6 @@ caught up with the store by revision."""
 from __future__ import annotations
 
 import contextlib
-import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,10 +55,9 @@ class IndexesMixin:
             return index_dir_of(Path(url.database))
         if url.get_backend_name() == "sqlite":
             return None
-        from taskkb.location import user_dir
+        from taskkb.location import server_index_dir
 
-        digest = hashlib.sha256(self.store.url.encode()).hexdigest()[:16]
-        return user_dir("cache") / "indexes" / digest
+        return server_index_dir(self.store.url)
 
     def _index_path(self, name: str, model_name: str, checksum: str) -> Path | None:
         from taskkb.location import index_file
