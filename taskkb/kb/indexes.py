@@ -10,15 +10,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from taskkb.errors import TaskKBError
+from taskkb.kb.lexical_counts import LEXICAL_CHUNK, Counts
 
 if TYPE_CHECKING:
     import numpy as np
 
     from taskkb.index import VectorIndex
     from taskkb.lexical import LexicalIndex
-
-
-
 
 
 @dataclass
@@ -29,11 +27,6 @@ class _LiveIndex:
     revision: int
     model_id: int
     path: Path | None
-
-
-
-LEXICAL_CHUNK = 20_000
-"""Tasks analysed together when a lexical index is built or caught up."""
 
 
 class IndexesMixin:
@@ -234,7 +227,7 @@ class IndexesMixin:
         import numpy as np
 
         from taskkb.fields import PROFILES
-        from taskkb.lexical import LexicalIndex, saved_revision
+        from taskkb.lexical import LexicalIndex, saved_revision, stack_counts
 
         paths = {p: self._lexical_path(p) for p in PROFILES}
         current: dict[str, LexicalIndex | None] = {}
@@ -264,10 +257,10 @@ class IndexesMixin:
             expected = r.count()
             build = [p for p, live in current.items() if live is None]
             if build:
-                ids, counts = self._lexical_counts(r, build)
-                for p in build:
+                ids, parts = self._lexical_counts(r, build, expected=expected)
+                for p in build:  # a profile at a time: its parts freed as it is built
                     current[p] = LexicalIndex.empty(revision).updated_counts(
-                        ids, *counts[p], revision=revision)
+                        ids, *stack_counts(parts.pop(p)), revision=revision)
                 changed.update(build)
             behind: dict[int, list[str]] = {}
             for p, live in current.items():
@@ -275,12 +268,12 @@ class IndexesMixin:
                     behind.setdefault(live.revision, []).append(p)
             for since, profiles in behind.items():
                 gone = np.union1d(r.removed_since(since), r.written_since(since)).tolist()
-                ids, counts = self._lexical_counts(r, profiles, gone)
+                ids, parts = self._lexical_counts(r, profiles, gone, expected=len(gone))
                 for p in profiles:
                     live = current[p]
                     assert live is not None
-                    current[p] = live.updated_counts(ids, *counts[p], remove=gone,
-                                                     revision=revision)
+                    current[p] = live.updated_counts(ids, *stack_counts(parts.pop(p)),
+                                                     remove=gone, revision=revision)
                 changed.update(profiles)
         wrong = any(live is None or len(live) != expected for live in current.values())
         if wrong and not rebuild:  # anything unexpected: the store is the truth
@@ -297,37 +290,26 @@ class IndexesMixin:
                     live.save(path, by_row=p == "tree")
 
     def _lexical_counts(self, r: Any, profiles: Sequence[str],
-                        task_ids: Sequence[int] | None = None
-                        ) -> tuple[np.ndarray, dict[str, tuple[Any, list[str]]]]:
-        """The task ids (all, or ``task_ids`` still stored) and each profile's count matrix
-        and vocabulary; each task's row is read once, each distinct piece analysed once
-        per chunk of ``LEXICAL_CHUNK`` tasks (so that memory is bounded by a chunk's pieces
-        and the postings, however large the knowledge base)."""
+                        task_ids: Sequence[int] | None = None, *, expected: int = 0
+                        ) -> tuple[np.ndarray, dict[str, list[Counts]]]:
+        """The task ids (all, or ``task_ids`` still stored) and each profile's count
+        matrices, one per chunk of ``LEXICAL_CHUNK`` tasks (:mod:`taskkb.kb.lexical_counts`:
+        each distinct piece analysed once per chunk, in worker processes for a large
+        build, so that memory is bounded by a chunk's pieces and the postings, however
+        large the knowledge base). ``expected`` is about how many tasks there are."""
         import numpy as np
 
-        from taskkb.fields import TermTable
-        from taskkb.lexical import count_matrix, stack_counts
+        from taskkb.kb.lexical_counts import counted_chunks
 
         ids: list[int] = []
-        parts: dict[str, list[tuple[Any, list[str]]]] = {p: [] for p in profiles}
-        table, units = TermTable(), []
-
-        def flush() -> None:
-            nonlocal table, units
-            if units:
-                for p in profiles:
-                    parts[p].append(count_matrix(units, table.terms(p)))
-            table, units = TermTable(), []
-
-        for page in r.text_rows(task_ids, batch=min(2_000, LEXICAL_CHUNK)):
-            for task_id, tree_id, canonical, xml, is_main in page:
-                ids.append(task_id)
-                units.append(table.stored_units(tree_id, canonical, xml, is_main))
-            if len(units) >= LEXICAL_CHUNK:
-                flush()
-        flush()
-        counts = {p: stack_counts(parts[p]) for p in profiles}
-        return np.array(ids, dtype=np.int64), counts
+        parts: dict[str, list[Counts]] = {p: [] for p in profiles}
+        pages = r.text_rows(task_ids, batch=min(2_000, LEXICAL_CHUNK))
+        for chunk_ids, counts in counted_chunks(pages, profiles, expected_rows=expected,
+                                                size=LEXICAL_CHUNK):
+            ids.extend(chunk_ids)
+            for p in profiles:
+                parts[p].append(counts[p])
+        return np.array(ids, dtype=np.int64), parts
 
     def rebuild_lexical(self) -> LexicalIndex:
         """Throw the lexical indexes (every profile) away and build them again from the
