@@ -104,6 +104,19 @@ def test_resolve_url_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> N
         open_store("nonsense://kb")
 
 
+def test_a_missing_postgresql_driver_says_how_to_install_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without psycopg, a PostgreSQL URL is one line that names the extra to install."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # import psycopg fails
+    with pytest.raises(TaskKBError) as info:
+        open_store("postgresql+psycopg://someone@127.0.0.1:1/nothing")
+    text = str(info.value)
+    assert text.startswith("no database driver for postgresql+psycopg://someone@127.0.0.1:1")
+    assert "pip install 'taskkb[postgresql]'" in text and "\n" not in text
+
+
 def test_bad_server_is_one_clear_error() -> None:
     with pytest.raises(TaskKBError) as info:
         open_store("postgresql+psycopg://someone:secret@127.0.0.1:1/nothing")

@@ -152,7 +152,9 @@ def make_engine(url: str) -> Engine:
     try:
         engine = sa.create_engine(u, **kwargs)
     except (ImportError, sa.exc.NoSuchModuleError) as exc:
-        raise TaskKBError(f"no database driver for {display_url(url)}: {exc}") from None
+        hint = (" (pip install 'taskkb[postgresql]' installs psycopg)"
+                if backend == "postgresql" else "")
+        raise TaskKBError(f"no database driver for {display_url(url)}: {exc}{hint}") from None
     if backend == "sqlite":
         event.listen(engine, "connect", _on_sqlite_connect)
         event.listen(engine, "begin", _on_sqlite_begin)
