@@ -1,10 +1,12 @@
-"""A fast, read-only answer to ``similar --id`` on a SQLite knowledge base.
+"""A fast, read-only answer to ``similar --id`` on a SQLite or PostgreSQL knowledge base.
 
 Most of a short query's time is start-up: importing SQLAlchemy alone takes longer than the
-search. When the knowledge base is a SQLite file whose schema is current and whose index
-file is up to date, this module answers through the store's light lookups
+search. When the knowledge base is a SQLite file (or a PostgreSQL database named by a plain
+``postgresql[+psycopg]://`` URL) whose schema is current and whose index file is up to date,
+this module answers through the store's light lookups
 (:meth:`taskkb.store.lookups.Lookups.open_sqlite`: the standard library's ``sqlite3``,
-read-only, running the same SQL as the store's :class:`~taskkb.store.Reader`) and the saved
+read-only; :meth:`~taskkb.store.lookups.Lookups.open_psycopg`: psycopg itself, read-only;
+both running the same SQL as the store's :class:`~taskkb.store.Reader`) and the saved
 flat index, memory-mapped and scanned with numpy
 (:class:`taskkb.index.FlatVectors`: no FAISS import, no copy of the index). In every other
 case it returns ``None`` and the caller takes the full path through
@@ -14,11 +16,19 @@ agree (a test compares them).
 
 from __future__ import annotations
 
+import re
 import sqlite3
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from taskkb.location import index_dir_of, index_file, lexical_file, sqlite_file
+from taskkb.location import (
+    db_spec,
+    index_dir_of,
+    index_file,
+    lexical_file,
+    server_index_dir,
+    sqlite_file,
+)
 from taskkb.store.lookups import Lookups
 
 if TYPE_CHECKING:
@@ -37,6 +47,9 @@ def similar_by_id(
         return None
     if index_kind != "flat":
         return None  # an HNSW index needs FAISS: the full path
+    spec = db_spec(db)
+    if _PLAIN_POSTGRESQL.fullmatch(spec):
+        return _on_postgresql(spec, task_id, k, measure, method)
     path = sqlite_file(db)
     if path is None or not path.is_file():
         return None
@@ -45,14 +58,40 @@ def similar_by_id(
     except sqlite3.Error:
         return None
     try:
-        return _answer(lookups, path, task_id, k, measure, method)
+        return _answer(lookups, index_dir_of(path), task_id, k, measure, method)
     except (sqlite3.Error, ValueError, OSError, OverflowError):
         return None  # (an id beyond SQLite's integers: the full path says so)
     finally:
         con.close()
 
 
-def _answer(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
+# A PostgreSQL URL that libpq reads as SQLAlchemy does: psycopg's driver (or the default),
+# no query options (SQLAlchemy's and libpq's differ), a host and a database.
+_PLAIN_POSTGRESQL = re.compile(r"postgresql(\+psycopg)?://[^?#/\s]+/[^?#/\s]+")
+
+
+def _on_postgresql(url: str, task_id: int, k: int, measure: str, method: str
+                   ) -> list[Result] | None:
+    """:func:`similar_by_id` over psycopg (its index files are where the store keeps a
+    server database's: :func:`taskkb.location.server_index_dir` of the URL)."""
+    try:
+        import psycopg
+    except ImportError:
+        return None
+    conninfo = "postgresql://" + url.split("://", 1)[1]
+    try:
+        lookups, con = Lookups.open_psycopg(conninfo)
+    except psycopg.Error:
+        return None  # the full path reports it in one line
+    try:
+        return _answer(lookups, server_index_dir(url), task_id, k, measure, method)
+    except (psycopg.Error, ValueError, OSError, OverflowError):
+        return None
+    finally:
+        con.close()
+
+
+def _answer(lookups: Lookups, base: Path, task_id: int, k: int, measure: str,
             method: str) -> list[Result] | None:
     import numpy as np
 
@@ -70,7 +109,7 @@ def _answer(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     found = lookups.vector(task_id, "word", model_id)
     if found is None:
         return None  # unknown id or no vector: the full path says which, in one line
-    file = index_file(index_dir_of(path), "word", identity.name, identity.checksum, "flat")
+    file = index_file(base, "word", identity.name, identity.checksum, "flat")
     if not file.exists():
         return None
     index, manifest = FlatVectors.open(file, populate=method != "hybrid")
@@ -79,7 +118,7 @@ def _answer(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
         return None
     vector = np.frombuffer(found, dtype="<f4").astype(np.float32)
     if method == "hybrid":
-        return _hybrid(lookups, path, task_id, k, measure, revision, index, vector)
+        return _hybrid(lookups, base, task_id, k, measure, revision, index, vector)
     ranked = rank_hits(index, vector, k, measure, exclude=(task_id,))  # type: ignore[arg-type]
     if not ranked:
         return None
@@ -100,7 +139,7 @@ def _rows(lookups: Lookups, ids: list[int]) -> dict[int, tuple] | None:
     return {i: (t.tree_id, t.category, t.source) for i, t in found.items()}
 
 
-def _hybrid(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
+def _hybrid(lookups: Lookups, base: Path, task_id: int, k: int, measure: str,
             revision: int, index, vector) -> list[Result] | None:
     """``similar(task_id, method="hybrid")`` from the saved lexical (tree profile) and word
     indexes, when both reflect the store's revision."""
@@ -109,7 +148,7 @@ def _hybrid(lookups: Lookups, path: Path, task_id: int, k: int, measure: str,
     from taskkb.ranking import RERANK_POOL, fused_results, order_fused
     from taskkb.versions import FIELDS_VERSION
 
-    file = lexical_file(index_dir_of(path), "tree", FIELDS_VERSION)
+    file = lexical_file(base, "tree", FIELDS_VERSION)
     if not file.exists():
         return None
     lexical = LexicalIndex.load(file)

@@ -90,3 +90,59 @@ def test_a_path_with_url_characters_is_the_file_used(tmp_path: Path, name: str) 
     from taskkb.location import sqlite_file
 
     assert sqlite_file(store.resolve_url(str(db))) == db.resolve()
+
+
+# -- on PostgreSQL: psycopg itself, no SQLAlchemy ------------------------------------------
+
+
+@pytest.fixture
+def pg_db(pg_database_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The bundled corpus in a PostgreSQL database, its index files in a cache of its own."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    with KnowledgeBase(pg_database_url) as kb:
+        kb.ingest([str(ROOT / "corpus" / "train"), str(ROOT / "corpus" / "test")])
+    return pg_database_url
+
+
+@pytest.mark.parametrize("method", ["word", "hybrid"])
+def test_same_answers_as_the_knowledge_base_on_postgresql(pg_db: str, method: str) -> None:
+    with KnowledgeBase(pg_db) as kb:
+        for task_id in (1, 17, 44):
+            full = kb.similar(task_id, 7, method=method)  # (hybrid: builds the lexical index)
+            fast = similar_by_id(pg_db, task_id, 7, method=method)
+            assert fast is not None
+            assert [(r.id, r.tree, r.category, r.source) for r in fast] == \
+                [(r.id, r.tree, r.category, r.source) for r in full]
+            assert [r.score for r in fast] == pytest.approx([r.score for r in full], abs=1e-9)
+
+
+def test_on_postgresql_it_steps_aside_when_it_cannot_answer_exactly(pg_db: str) -> None:
+    assert similar_by_id(pg_db, 99999, 5) is None  # unknown id
+    assert similar_by_id(pg_db, 1, 5, method="hybrid") is None  # no lexical index yet
+    assert similar_by_id(pg_db + "?connect_timeout=3", 1, 5) is None  # options: SQLAlchemy's
+    with KnowledgeBase(pg_db) as kb:  # a write that no index has seen yet
+        kb.store.add_tasks([store.TaskRecord.from_tree(
+            Tree("New", Node(Kind.ACTION, "WeldSeam")), "-")])
+    assert similar_by_id(pg_db, 1, 5) is None
+    with KnowledgeBase(pg_db) as kb:
+        kb.sync_index("word", save=True)
+    assert similar_by_id(pg_db, 1, 5) is not None
+    wrong = pg_db.replace("://", "://nobody:wrong@", 1) if "@" not in pg_db else \
+        pg_db.split("://", 1)[0] + "://nobody:wrong@" + pg_db.split("@", 1)[1]
+    assert similar_by_id(wrong, 1, 5) is None  # refused: the full path says why
+
+
+def test_on_postgresql_the_launcher_answers_without_sqlalchemy(pg_db: str) -> None:
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; from taskkb.launch import main; "
+            f"sys.argv = ['taskkb', '--db', {pg_db!r}, 'similar', '--id', '5', "
+            "'--method', 'word']; main(); "
+            "print(sorted(m for m in ('click', 'sqlalchemy', 'faiss', 'taskkb.kb') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True, env=dict(os.environ)).stdout
+    assert out.splitlines()[-1] == "[]"
+    assert out.splitlines()[0].split()[:2] == ["rank", "id"]

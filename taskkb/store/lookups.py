@@ -7,7 +7,8 @@ here as SQL text with named parameters (``:name``), run through one :class:`Look
 - the **full** form: the store's SQLAlchemy connection (:class:`taskkb.store.Reader` has
   one, as ``reader.lookups``), the driver's own paramstyle, no statement compilation;
 - the **light** form: a read-only standard-library ``sqlite3`` connection
-  (:meth:`Lookups.open_sqlite`), for a one-shot ``taskkb similar --id`` that should not
+  (:meth:`Lookups.open_sqlite`), or a read-only ``psycopg`` one on PostgreSQL
+  (:meth:`Lookups.open_psycopg`), for a one-shot ``taskkb similar --id`` that should not
   pay SQLAlchemy's import (:mod:`taskkb.quick`).
 
 Both return the same values: JSON columns are decoded here whether the driver decodes them
@@ -129,6 +130,28 @@ class Lookups:
 
         def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
             return con.execute(sql, dict(params)).fetchall()
+
+        return cls(run), con
+
+    @classmethod
+    def open_psycopg(cls, conninfo: str, timeout: float = 2.0) -> tuple[Lookups, Any]:
+        """The light form on PostgreSQL: a read-only ``psycopg`` connection (``conninfo``, a
+        libpq URI) in one repeatable-read transaction, and its lookups (close the connection
+        when done). Raises ``psycopg.Error`` (and ImportError without psycopg)."""
+        import psycopg
+
+        con = psycopg.connect(conninfo, connect_timeout=max(1, round(timeout)))
+        con.isolation_level = psycopg.IsolationLevel.REPEATABLE_READ  # as the store reads
+        con.read_only = True
+        cache: dict[str, str] = {}
+
+        def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
+            text = cache.get(sql)
+            if text is None:
+                text = cache[sql] = _pyformat(sql)
+            with con.cursor() as cur:
+                cur.execute(text, dict(params))
+                return [tuple(r) for r in cur.fetchall()]
 
         return cls(run), con
 
