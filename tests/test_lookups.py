@@ -52,9 +52,16 @@ def test_full_form_matches_whole_rows(kb: KnowledgeBase) -> None:
         assert lookups.summaries([]) == {}
 
 
-def test_light_form_equals_full_form(tmp_path: Path) -> None:
-    path = tmp_path / "kb.sqlite"
-    with KnowledgeBase(path) as kb:
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_light_form_equals_full_form(tmp_path: Path, backend: str,
+                                     request: pytest.FixtureRequest) -> None:
+    """sqlite3 or psycopg itself, read-only, gives what the store's own connection does."""
+    if backend == "sqlite":
+        path = tmp_path / "kb.sqlite"
+        url = str(path)
+    else:
+        url = request.getfixturevalue("pg_database_url")
+    with KnowledgeBase(url, index_dir=tmp_path / "index") as kb:
         kb.ingest([str(ROOT / "corpus" / "train")])
         ids = kb.store.task_ids()
         model = kb.store.get_or_create_model(kb.method("word").identity)
@@ -64,7 +71,10 @@ def test_light_form_equals_full_form(tmp_path: Path) -> None:
                         full.model_id(model.name, model.dim, model.checksum),
                         full.summaries(ids), [full.terms_row(i) for i in ids],
                         [full.vector(i, "word", model.id) for i in ids])
-    light, con = Lookups.open_sqlite(path)
+    if backend == "sqlite":
+        light, con = Lookups.open_sqlite(path)
+    else:
+        light, con = Lookups.open_psycopg("postgresql://" + url.split("://", 1)[1])
     try:
         got = (light.schema_version(), light.revision(),
                light.model_id(model.name, model.dim, model.checksum),
