@@ -720,6 +720,15 @@ def test_kernel_adds_descending_columns_in_one_call(monkeypatch: pytest.MonkeyPa
         descending = bool(np.all(np.diff(columns) < 0))
         assert calls == ([2 * len(columns) - 1] if descending
                          else [1] * int(np.count_nonzero(sizes[columns])))
+    # Positions past the rows' type (int32 rows, more than 2**31 postings before a column)
+    # would not fit the one call's spans: a call per column then. Shown with a fake indptr
+    # whose last position is past int32 (the columns used lie below it).
+    far = indptr.copy()
+    far[-1] = 2**31
+    calls.clear()
+    got = np.zeros(n, np.float32)
+    add(got, far, rows, tf, np.array([30, 5, 0]), np.ones(3, np.float32))
+    assert calls == [1] * int(np.count_nonzero(sizes[[30, 5, 0]]))
 
 
 def test_a_saved_index_is_aligned_for_the_kernel(tmp_path: Path) -> None:

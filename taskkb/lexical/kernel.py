@@ -71,8 +71,10 @@ def _checked_adder() -> ColumnAdder | None:
         if acc.dtype != np.float32 or tf.dtype != np.float32:
             raise TypeError("the lexical kernel adds float32 postings into float32 sums")
         n, m = len(acc), len(columns)
-        if m > 1 and bool(np.all(columns[1:] < columns[:-1])):
-            # Descending: one call, the columns' spans interleaved with empty ones.
+        if (m > 1 and int(indptr[-1]) <= np.iinfo(rows.dtype).max
+                and bool(np.all(columns[1:] < columns[:-1]))):
+            # Descending: one call, the columns' spans interleaved with empty ones (as
+            # positions in the postings, of the rows' type: only while every one fits).
             spans = np.empty(2 * m, dtype=rows.dtype)
             spans[0::2] = indptr[columns]
             spans[1::2] = indptr[columns + 1]
