@@ -23,14 +23,11 @@ standard input.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import itertools
 import json
 import os
-import signal
 import sys
-import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -226,43 +223,15 @@ def prepare_sources(
 _WORKER_METHODS: dict[str, Any] = {}  # a worker's methods, set by its initializer
 
 
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-_WATCH_PARENT_S = 0.5
-
-
 def _init_worker(parent: int, methods: Mapping[str, EmbeddingMethod]) -> None:
-    """Worker initializer (``methods`` arrive through fork, not pickling).
-
-    * The worker dies with the ingest: killed (``kill -9``) or crashed, the main process
-      cannot stop its pool, and a worker waiting for work would wait forever. The kernel
-      sends it SIGKILL when its parent goes (``PR_SET_PDEATHSIG``); where that is refused
-      (a seccomp sandbox), a thread watches the parent instead.
-    * Ctrl-C is the main process's to handle (it stops the pool and reports).
-    * Workers yield the CPU to the main process, whose writes are the critical path.
-    """
-    import ctypes
+    """Worker initializer (``methods`` arrive through fork, not pickling): the worker dies
+    with the ingest, leaves Ctrl-C to it and yields the CPU to its writes
+    (:func:`taskkb.workers.tie_to_parent`)."""
+    from taskkb.workers import tie_to_parent
 
     _WORKER_METHODS.clear()
     _WORKER_METHODS.update(methods)
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        watched_by_kernel = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        watched_by_kernel = False
-    if os.getppid() != parent:  # the parent went before the line above: go too
-        os._exit(1)
-    if not watched_by_kernel:
-        import threading
-
-        def watch() -> None:
-            while os.getppid() == parent:
-                time.sleep(_WATCH_PARENT_S)
-            os._exit(1)
-
-        threading.Thread(target=watch, name="taskkb-parent-watch", daemon=True).start()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    with contextlib.suppress(OSError):
-        os.nice(WORKER_NICENESS)
+    tie_to_parent(parent, WORKER_NICENESS)
 
 
 def _prepare_in_worker(sources: list[Source]) -> PreparedChunk:

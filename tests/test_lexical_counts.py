@@ -14,7 +14,7 @@ from taskkb.kb import lexical_counts
 ROOT = Path(__file__).resolve().parents[1]
 
 _SCRIPT = textwrap.dedent("""
-    import multiprocessing, sys
+    import multiprocessing, os, signal, sys
     import numpy as np
     from taskkb.kb import KnowledgeBase
     from taskkb.kb.lexical_counts import counted_chunks
@@ -29,6 +29,9 @@ _SCRIPT = textwrap.dedent("""
     forked, children = [], set()
     for got in counted_chunks([rows[:9], rows[9:]], profiles, expected_rows=len(rows),
                               size=6):
+        if not children:  # Ctrl-C reaches the workers too: they leave it to this process
+            for p in multiprocessing.active_children():
+                os.kill(p.pid, signal.SIGINT)
         children.update(p.pid for p in multiprocessing.active_children())
         forked.append(got)
     assert children, "no worker process was used"
@@ -48,8 +51,9 @@ _SCRIPT = textwrap.dedent("""
 def test_worker_processes_count_exactly_what_this_process_counts(tmp_path: Path) -> None:
     """A build's chunks counted in forked workers (a process with no other thread) are the
     matrices this process makes of the same chunks, bit for bit, in the same order, pages
-    regrouped into chunks across their boundaries. Run in a fresh interpreter: the test
-    process has threads of its own, and workers are refused beside threads."""
+    regrouped into chunks across their boundaries; a SIGINT sent to the workers midway
+    changes nothing (Ctrl-C is the parent's to handle). Run in a fresh interpreter: the
+    test process has threads of its own, and workers are refused beside threads."""
     if not sys.platform.startswith("linux"):
         return
     done = subprocess.run(

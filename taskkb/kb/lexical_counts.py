@@ -14,6 +14,7 @@ in a child.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 from collections.abc import Iterable, Iterator, Sequence
@@ -68,8 +69,6 @@ def _workers(expected_rows: int, size: int) -> int:
         return 0
     if threading.active_count() != 1:
         return 0
-    import os
-
     try:
         cpus = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
@@ -99,11 +98,13 @@ def counted_chunks(pages: Iterable[list[Row]], profiles: Sequence[str], *,
     from concurrent.futures.process import BrokenProcessPool
 
     from taskkb.errors import TaskKBError
+    from taskkb.workers import tie_to_parent
 
     # What is garbage at the fork stays uncollected in the children: a database connection
     # the caller dropped is never closed from a child (a PostgreSQL one shares its socket).
     gc.freeze()
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"),
+                               initializer=tie_to_parent, initargs=(os.getpid(),))
     try:
         pending: deque[Future[tuple[list[int], dict[str, Counts]]]] = deque()
         for chunk in chunks:
