@@ -238,14 +238,6 @@ def _prepare_in_worker(sources: list[Source]) -> PreparedChunk:
     return prepare_sources(sources, _WORKER_METHODS, keep_trees=False)
 
 
-def _usable_cpus() -> int:
-    """CPUs this process may run on (its affinity), else the machine's count."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, EmbeddingMethod],
                  sources: Sequence[Source]) -> int:
     """How many worker processes to use beside this one (0: none).
@@ -264,7 +256,9 @@ def worker_count(jobs: int | None, n_files: int, methods: Mapping[str, Embedding
     if any(s.path is None for s in sources):
         return 0
     if jobs is None:
-        return min(_usable_cpus(), n_files // MIN_FILES_PER_WORKER)
+        from taskkb.workers import usable_cpus
+
+        return min(usable_cpus(), n_files // MIN_FILES_PER_WORKER)
     return max(0, jobs)
 
 

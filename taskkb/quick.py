@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 import sqlite3
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from taskkb.location import (
     db_spec,
@@ -32,6 +32,8 @@ from taskkb.location import (
 from taskkb.store.lookups import Lookups
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from taskkb.ranking import Result
 
 SCHEMA_HEAD = "0004"  # taskkb.store.SCHEMA_HEAD (a test keeps the two equal)
@@ -53,14 +55,24 @@ def similar_by_id(
     path = sqlite_file(db)
     if path is None or not path.is_file():
         return None
+    return _over(lambda: Lookups.open_sqlite(path), sqlite3.Error, index_dir_of(path),
+                 task_id, k, measure, method)
+
+
+def _over(open_lookups: Callable[[], tuple[Lookups, Any]], error: type[Exception],
+          base: Path, task_id: int, k: int, measure: str, method: str
+          ) -> list[Result] | None:
+    """:func:`_answer` over the connection ``open_lookups`` makes (closed after); None when
+    it cannot be opened or a read fails with the driver's ``error`` (the full path reports
+    it in one line), or a value does not fit (an id beyond the database's integers)."""
     try:
-        lookups, con = Lookups.open_sqlite(path)
-    except sqlite3.Error:
+        lookups, con = open_lookups()
+    except error:
         return None
     try:
-        return _answer(lookups, index_dir_of(path), task_id, k, measure, method)
-    except (sqlite3.Error, ValueError, OSError, OverflowError):
-        return None  # (an id beyond SQLite's integers: the full path says so)
+        return _answer(lookups, base, task_id, k, measure, method)
+    except (error, ValueError, OSError, OverflowError):
+        return None
     finally:
         con.close()
 
@@ -79,16 +91,8 @@ def _on_postgresql(url: str, task_id: int, k: int, measure: str, method: str
     except ImportError:
         return None
     conninfo = "postgresql://" + url.split("://", 1)[1]
-    try:
-        lookups, con = Lookups.open_psycopg(conninfo)
-    except psycopg.Error:
-        return None  # the full path reports it in one line
-    try:
-        return _answer(lookups, server_index_dir(url), task_id, k, measure, method)
-    except (psycopg.Error, ValueError, OSError, OverflowError):
-        return None
-    finally:
-        con.close()
+    return _over(lambda: Lookups.open_psycopg(conninfo), psycopg.Error,
+                 server_index_dir(url), task_id, k, measure, method)
 
 
 def _answer(lookups: Lookups, base: Path, task_id: int, k: int, measure: str,

@@ -12,6 +12,14 @@ _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _WATCH_PARENT_S = 0.5
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def tie_to_parent(parent: int, niceness: int = 5) -> None:
     """Set up a forked worker whose parent's pid is ``parent``.
 
@@ -46,4 +54,4 @@ def tie_to_parent(parent: int, niceness: int = 5) -> None:
         os.nice(niceness)
 
 
-__all__ = ["tie_to_parent"]
+__all__ = ["tie_to_parent", "usable_cpus"]

@@ -127,8 +127,10 @@ def test_on_postgresql_it_steps_aside_when_it_cannot_answer_exactly(pg_db: str) 
     with KnowledgeBase(pg_db) as kb:
         kb.sync_index("word", save=True)
     assert similar_by_id(pg_db, 1, 5) is not None
-    wrong = pg_db.replace("://", "://nobody:wrong@", 1) if "@" not in pg_db else \
-        pg_db.split("://", 1)[0] + "://nobody:wrong@" + pg_db.split("@", 1)[1]
+    import sqlalchemy as sa
+
+    wrong = sa.engine.make_url(pg_db).set(username="nobody", password="wrong") \
+        .render_as_string(hide_password=False)
     assert similar_by_id(wrong, 1, 5) is None  # refused: the full path says why
 
 

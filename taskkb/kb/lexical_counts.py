@@ -69,10 +69,9 @@ def _workers(expected_rows: int, size: int) -> int:
         return 0
     if threading.active_count() != 1:
         return 0
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
+    from taskkb.workers import usable_cpus
+
+    cpus = usable_cpus()
     return min(MAX_WORKERS, cpus) if cpus > 1 else 0
 
 

@@ -72,6 +72,25 @@ def _pyformat(sql: str) -> str:
     return _NAMED.sub(r"%(\1)s", sql.replace("%", "%%"))
 
 
+def _cursor_run(dbapi: Any, translate: Callable[[str], str]) -> Run:
+    """A :data:`Run` on a DB-API connection's own cursors, each statement's SQL translated
+    to the driver's paramstyle once."""
+    cache: dict[str, str] = {}
+
+    def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
+        text = cache.get(sql)
+        if text is None:
+            text = cache[sql] = translate(sql)
+        cur = dbapi.cursor()
+        try:
+            cur.execute(text, dict(params))
+            return [tuple(r) for r in cur.fetchall()]
+        finally:
+            cur.close()
+
+    return run
+
+
 class Lookups:
     """The small reads of a query, over one connection (see the module's docstring)."""
 
@@ -88,25 +107,17 @@ class Lookups:
             # are raised as SQLAlchemy's, as every other read's are.
             import sqlalchemy as sa
 
-            dbapi = conn.connection.dbapi_connection
             error = conn.dialect.loaded_dbapi.Error
-            cache: dict[str, str] = {}
             # sqlite3 takes :name whatever it says; psycopg wants %(name)s.
             translate = _pyformat if style == "pyformat" else str
+            driver_run = _cursor_run(conn.connection.dbapi_connection, translate)
 
             def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
-                text = cache.get(sql)
-                if text is None:
-                    text = cache[sql] = translate(sql)
                 try:
-                    cur = dbapi.cursor()
-                    try:
-                        cur.execute(text, dict(params))
-                        return [tuple(r) for r in cur.fetchall()]
-                    finally:
-                        cur.close()
+                    return driver_run(sql, params)
                 except error as exc:
-                    raise sa.exc.DBAPIError.instance(text, params, exc, error) from exc
+                    raise sa.exc.DBAPIError.instance(translate(sql), params, exc,
+                                                     error) from exc
         else:
             import sqlalchemy as sa
 
@@ -143,17 +154,7 @@ class Lookups:
         con = psycopg.connect(conninfo, connect_timeout=max(1, round(timeout)))
         con.isolation_level = psycopg.IsolationLevel.REPEATABLE_READ  # as the store reads
         con.read_only = True
-        cache: dict[str, str] = {}
-
-        def run(sql: str, params: Mapping[str, Any]) -> list[tuple]:
-            text = cache.get(sql)
-            if text is None:
-                text = cache[sql] = _pyformat(sql)
-            with con.cursor() as cur:
-                cur.execute(text, dict(params))
-                return [tuple(r) for r in cur.fetchall()]
-
-        return cls(run), con
+        return cls(_cursor_run(con, _pyformat)), con
 
     def _one(self, sql: str, params: Mapping[str, Any] | None = None) -> tuple | None:
         rows = self._run(sql, params or {})
